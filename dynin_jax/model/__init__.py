@@ -1,0 +1,23 @@
+"""The masked-diffusion transformer backbone (SPEC §1): config presets, pure forward, sharding hooks."""
+
+from dynin_jax.model.config import PRESETS, ModelConfig
+from dynin_jax.model.partitioning import activation_sharding, constrain, logical_to_spec
+from dynin_jax.model.remat import REMAT_POLICIES
+from dynin_jax.model.transformer import (
+    PARAM_PATHS,
+    Transformer,
+    abstract_params,
+    apply,
+    count_params,
+    final_hidden,
+    init,
+    init_params,
+    param_logical_axes,
+    project_logits,
+)
+
+__all__ = [
+    "PARAM_PATHS", "PRESETS", "REMAT_POLICIES", "ModelConfig", "Transformer", "abstract_params",
+    "activation_sharding", "apply", "constrain", "count_params", "final_hidden", "init", "init_params",
+    "logical_to_spec", "param_logical_axes", "project_logits",
+]

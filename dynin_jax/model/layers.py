@@ -1,0 +1,78 @@
+"""Pure functions of one LLaDA block (SPEC §1, upstream_architecture.md §1.3).
+
+Numerics follow `modeling_llada.py`: RMSNorm statistics in fp32, cast back, then times the weight;
+RoPE in fp32 with NeoX half-split rotation; SwiGLU `ff_out(silu(ff_proj h) * up_proj h)`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.ad_checkpoint import checkpoint_name
+
+from dynin_jax.model.attention import dot_product_attention
+from dynin_jax.model.partitioning import constrain
+
+# Per-layer parameter names, in the order of the block (also the keys of the per-layer dict).
+LAYER_PARAMS = ("attn_norm", "q_proj", "k_proj", "v_proj", "attn_out", "ff_norm", "ff_proj", "up_proj",
+                "ff_out")
+
+
+def rms_norm(x: jax.Array, weight: jax.Array, eps: float) -> jax.Array:
+    """x: [..., D] in any dtype; weight: [D]. Returns x's dtype.
+
+    Upstream order: normalise in fp32, cast back to x.dtype, THEN multiply by the weight (in x.dtype).
+    """
+    x32 = x.astype(jnp.float32)
+    y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + eps)
+    return y.astype(x.dtype) * weight.astype(x.dtype)
+
+
+def rope_cos_sin(positions_bl: jax.Array, head_dim: int, theta: float) -> tuple[jax.Array, jax.Array]:
+    """positions: int[B, L] -> (cos, sin), each fp32[B, L, H] with emb = concat(freqs, freqs)."""
+    # inv_freq = 1/theta^(arange(0,H,2)/H), computed on the host in float64 and rounded once to fp32:
+    # device pow kernels differ by an ulp across backends, which at position 4000 is ~2e-4 rad.
+    inv_freq = (1.0 / theta ** (np.arange(0, head_dim, 2, dtype=np.float64) / head_dim)).astype(np.float32)
+    freqs = positions_bl.astype(jnp.float32)[..., None] * inv_freq  # [B, L, H/2]
+    emb = jnp.concatenate([freqs, freqs], axis=-1)
+    return jnp.cos(emb), jnp.sin(emb)
+
+
+def rotate_half(x: jax.Array) -> jax.Array:
+    """NeoX half split: concat(-x2, x1) over the last axis."""
+    x1, x2 = jnp.split(x, 2, axis=-1)
+    return jnp.concatenate([-x2, x1], axis=-1)
+
+
+def apply_rope(x_btnh: jax.Array, cos_blh: jax.Array, sin_blh: jax.Array) -> jax.Array:
+    """x: [B, L, N, H]; cos/sin: fp32[B, L, H]. Rotates in fp32, returns x's dtype."""
+    x32 = x_btnh.astype(jnp.float32)
+    cos, sin = cos_blh[:, :, None, :], sin_blh[:, :, None, :]
+    return (x32 * cos + rotate_half(x32) * sin).astype(x_btnh.dtype)
+
+
+def _dense(x: jax.Array, w: jax.Array, name: str) -> jax.Array:
+    return checkpoint_name(jnp.einsum("btd,df->btf", x, w.astype(x.dtype)), name)
+
+
+def layer_forward(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax.Array, sin_blh: jax.Array,
+                  valid_bl: jax.Array | None, *, n_heads: int, head_dim: int, eps: float,
+                  attention_impl: str) -> jax.Array:
+    """One block. x: [B, L, D] in the compute dtype; `layer` maps LAYER_PARAMS to one layer's arrays
+    (norm scales [D], kernels [in, out]; any dtype, cast to x's dtype at use)."""
+    b, l, _ = x_btd.shape
+    h = rms_norm(x_btd, layer["attn_norm"], eps)
+    q = _dense(h, layer["q_proj"], "query_proj").reshape(b, l, n_heads, head_dim)
+    k = _dense(h, layer["k_proj"], "key_proj").reshape(b, l, n_heads, head_dim)
+    v = _dense(h, layer["v_proj"], "value_proj").reshape(b, l, n_heads, head_dim)
+    q, k = apply_rope(q, cos_blh, sin_blh), apply_rope(k, cos_blh, sin_blh)
+    ctx = checkpoint_name(dot_product_attention(q, k, v, valid_bl, attention_impl), "context")
+    x_btd = x_btd + _dense(ctx.reshape(b, l, n_heads * head_dim), layer["attn_out"], "out_proj")
+    x_btd = constrain(x_btd, ("batch", "length", "embed"))
+
+    h = rms_norm(x_btd, layer["ff_norm"], eps)
+    act_btf = jax.nn.silu(_dense(h, layer["ff_proj"], "mlpwi_0")) * _dense(h, layer["up_proj"], "mlpwi_1")
+    act_btf = constrain(act_btf, ("batch", "length", "mlp"))
+    x_btd = x_btd + _dense(act_btf, layer["ff_out"], "mlpwo")
+    return constrain(x_btd, ("batch", "length", "embed"))

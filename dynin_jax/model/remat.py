@@ -1,0 +1,40 @@
+"""Named rematerialisation policies (MaxText naming); the config holds only the name.
+
+The forward tags activations with `jax.ad_checkpoint.checkpoint_name`:
+`query_proj`, `key_proj`, `value_proj` (q/k/v projections, before RoPE), `context` (attention output,
+[B, T, N, H]), `out_proj` (attention output projection), `mlpwi_0` (gate, ff_proj), `mlpwi_1`
+(up_proj), `mlpwo` (ff_out). A policy decides which of them the backward pass keeps instead of
+recomputing; the layer input is always kept.
+"""
+
+from __future__ import annotations
+
+import difflib
+
+import jax
+
+_cp = jax.checkpoint_policies
+
+QKV_NAMES = ("query_proj", "key_proj", "value_proj")
+PROJ_NAMES = QKV_NAMES + ("out_proj",)
+MLP_NAMES = ("mlpwi_0", "mlpwi_1", "mlpwo")
+CONTEXT_NAME = "context"
+
+# "none" -> no jax.checkpoint at all (every intermediate saved); every other entry wraps each layer.
+REMAT_POLICIES = {
+    "none": None,
+    "full": _cp.nothing_saveable,
+    "save_qkv": _cp.save_only_these_names(*QKV_NAMES),
+    "save_dots": _cp.dots_saveable,
+    "minimal": _cp.save_only_these_names(*PROJ_NAMES, *MLP_NAMES),
+    "minimal_with_context": _cp.save_only_these_names(*PROJ_NAMES, *MLP_NAMES, CONTEXT_NAME),
+}
+
+
+def check_policy_name(name: str, field: str = "remat_policy") -> None:
+    """Raises a ValueError naming `field` (with the closest known name) when `name` is unknown."""
+    if name not in REMAT_POLICIES:
+        close = difflib.get_close_matches(str(name), list(REMAT_POLICIES), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"{field}={name!r} is not a known remat policy; expected one of "
+                         f"{sorted(REMAT_POLICIES)}{hint}")

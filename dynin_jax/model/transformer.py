@@ -1,0 +1,257 @@
+"""The masked-diffusion transformer (SPEC §1): LLaDA-8B topology as an NNX module and pure functions.
+
+Parameters are always stacked over layers (leading axis L), whether the forward scans or loops, and
+their paths mirror the LLaDA state dict (conversion is a transpose of each Linear):
+
+    wte/embedding [V, D]             blocks/attn_norm/scale [L, D]   blocks/ff_norm/scale [L, D]
+    blocks/{q,k,v}_proj/kernel [L, D, N*H]   blocks/attn_out/kernel [L, N*H, D]
+    blocks/{ff,up}_proj/kernel [L, D, F]     blocks/ff_out/kernel [L, F, D]
+    ln_f/scale [D]                   head/kernel [D, V]
+
+Typical use:
+    graphdef, params = init(cfg, jax.random.key(0))
+    logits = jax.jit(apply, static_argnums=0)(graphdef, params, tokens, attn_mask)
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from dynin_jax.model.config import ModelConfig
+from dynin_jax.model.layers import LAYER_PARAMS, layer_forward, rms_norm, rope_cos_sin
+from dynin_jax.model.partitioning import constrain
+from dynin_jax.model.remat import REMAT_POLICIES
+
+
+class Embedding(nnx.Module):
+    def __init__(self, shape: tuple[int, ...], std: float, dtype, key: jax.Array):
+        self.embedding = nnx.Param(std * jax.random.normal(key, shape, dtype))
+
+
+class Dense(nnx.Module):
+    def __init__(self, shape: tuple[int, ...], std: float, dtype, key: jax.Array):
+        self.kernel = nnx.Param(std * jax.random.normal(key, shape, dtype))
+
+
+class Norm(nnx.Module):
+    def __init__(self, shape: tuple[int, ...], dtype):
+        self.scale = nnx.Param(jnp.ones(shape, dtype))
+
+
+class Blocks(nnx.Module):
+    """All L layers' parameters, each stacked on a leading layer axis."""
+
+    def __init__(self, cfg: ModelConfig, key: jax.Array):
+        L, D, A, F = cfg.n_layers, cfg.d_model, cfg.qkv_width, cfg.mlp_hidden
+        pd, std = cfg.weight_dtype, cfg.init_std
+        k = dict(zip(("q_proj", "k_proj", "v_proj", "attn_out", "ff_proj", "up_proj", "ff_out"),
+                     jax.random.split(key, 7)))
+        self.attn_norm = Norm((L, D), pd)
+        self.q_proj = Dense((L, D, A), std, pd, k["q_proj"])
+        self.k_proj = Dense((L, D, A), std, pd, k["k_proj"])
+        self.v_proj = Dense((L, D, A), std, pd, k["v_proj"])
+        self.attn_out = Dense((L, A, D), std, pd, k["attn_out"])
+        self.ff_norm = Norm((L, D), pd)
+        self.ff_proj = Dense((L, D, F), std, pd, k["ff_proj"])
+        self.up_proj = Dense((L, D, F), std, pd, k["up_proj"])
+        self.ff_out = Dense((L, F, D), std, pd, k["ff_out"])
+
+    def arrays(self) -> dict[str, jax.Array]:
+        """{name: stacked array} for LAYER_PARAMS (norm scales [L, D], kernels [L, in, out])."""
+        out = {}
+        for name in LAYER_PARAMS:
+            mod = getattr(self, name)
+            out[name] = (mod.scale if isinstance(mod, Norm) else mod.kernel).get_value()
+        return out
+
+
+class Transformer(nnx.Module):
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        k_wte, k_blocks, k_head = jax.random.split(rngs.params(), 3)
+        pd, std = cfg.weight_dtype, cfg.init_std
+        self.wte = Embedding((cfg.vocab_size, cfg.d_model), std, pd, k_wte)
+        self.blocks = Blocks(cfg, k_blocks)
+        self.ln_f = Norm((cfg.d_model,), pd)
+        self.head = Dense((cfg.d_model, cfg.vocab_size), std, pd, k_head)
+
+    def __call__(self, tokens: jax.Array, attn_mask: jax.Array | None = None, *,
+                 positions: jax.Array | None = None, return_logits: bool = True,
+                 return_hidden: bool = False):
+        """tokens: int32[B, L]; attn_mask: bool[B, L] (True = real token) or None (all real);
+        positions: int32[B, L] RoPE positions (default arange(L) per row).
+
+        Returns logits fp32[B, L, V], or hidden[B, L, D] (compute dtype; the output of ln_f, i.e. the
+        input of the head), or (logits, hidden) when both are asked for.
+        """
+        if not (return_logits or return_hidden):
+            raise ValueError("Transformer: return_logits and return_hidden are both False; nothing to return")
+        hidden = self.final_hidden(tokens, attn_mask, positions=positions)
+        if not return_logits:
+            return hidden
+        logits = _project(hidden, self.head.kernel.get_value())
+        return (logits, hidden) if return_hidden else logits
+
+    def final_hidden(self, tokens: jax.Array, attn_mask: jax.Array | None = None, *,
+                     positions: jax.Array | None = None) -> jax.Array:
+        """hidden[B, L, D] after ln_f (compute dtype)."""
+        cfg = self.cfg
+        tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
+        x = jnp.take(self.wte.embedding.get_value(), tokens, axis=0).astype(cfg.compute_dtype)
+        x = constrain(x, ("batch", "length", "embed"))
+        cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta)
+        x = _run_layers(cfg, x, self.blocks.arrays(), cos, sin, attn_mask)
+        return rms_norm(x, self.ln_f.scale.get_value(), cfg.rms_eps)
+
+
+def _check_inputs(cfg: ModelConfig, tokens, attn_mask, positions):
+    tokens = jnp.asarray(tokens)
+    if tokens.ndim != 2:
+        raise ValueError(f"tokens must be int[B, L], got shape {tokens.shape}")
+    if not jnp.issubdtype(tokens.dtype, jnp.integer):
+        raise ValueError(f"tokens must be an integer array, got dtype {tokens.dtype}")
+    b, l = tokens.shape
+    if l > cfg.max_seq_len:
+        raise ValueError(f"tokens length {l} exceeds ModelConfig.max_seq_len={cfg.max_seq_len}")
+    if attn_mask is not None:
+        attn_mask = jnp.asarray(attn_mask)
+        if attn_mask.shape != (b, l):
+            raise ValueError(f"attn_mask shape {attn_mask.shape} must equal tokens shape {(b, l)}")
+        attn_mask = attn_mask.astype(bool)
+    if positions is None:
+        positions = jnp.broadcast_to(jnp.arange(l, dtype=jnp.int32), (b, l))
+    else:
+        positions = jnp.asarray(positions)
+        if positions.shape != (b, l):
+            raise ValueError(f"positions shape {positions.shape} must equal tokens shape {(b, l)}")
+    return tokens.astype(jnp.int32), attn_mask, positions
+
+
+def _run_layers(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, valid):
+    """Scan or loop the block over the stacked per-layer arrays (optionally rematerialised)."""
+    layer_fn = functools.partial(layer_forward, n_heads=cfg.n_heads, head_dim=cfg.head_dim,
+                                 eps=cfg.rms_eps, attention_impl=cfg.attention_impl)
+    body = lambda x_, layer: layer_fn(x_, layer, cos, sin, valid)  # noqa: E731
+    policy = REMAT_POLICIES[cfg.remat_policy]
+    if cfg.remat_policy != "none":
+        # prevent_cse is unneeded inside scan (the loop already blocks CSE) and costs speed there.
+        body = jax.checkpoint(body, policy=policy, prevent_cse=not cfg.scan_layers)
+    if cfg.scan_layers:
+        x, _ = jax.lax.scan(lambda c, layer: (body(c, layer), None), x, layers)
+        return x
+    for i in range(cfg.n_layers):
+        x = body(x, jax.tree.map(lambda a: a[i], layers))
+    return x
+
+
+def _project(hidden_btd: jax.Array, kernel_dv: jax.Array) -> jax.Array:
+    """hidden @ kernel with fp32 accumulation and output; the kernel is cast to the hidden's dtype."""
+    return jnp.einsum("btd,dv->btv", hidden_btd, kernel_dv.astype(hidden_btd.dtype),
+                      preferred_element_type=jnp.float32)
+
+
+# ---- pure-function API --------------------------------------------------------------------------
+
+def init(cfg: ModelConfig, key: jax.Array) -> tuple[nnx.GraphDef, nnx.State]:
+    """Builds the parameters from `key` (deterministic). Returns (graphdef, params state)."""
+    return nnx.split(Transformer(cfg, rngs=nnx.Rngs(params=key)), nnx.Param)
+
+
+def init_params(cfg: ModelConfig, key: jax.Array) -> nnx.State:
+    """Only the params state: jittable, e.g. `jax.jit(init_params, static_argnums=0, out_shardings=...)`."""
+    return init(cfg, key)[1]
+
+
+def abstract_params(cfg: ModelConfig) -> tuple[nnx.GraphDef, nnx.State]:
+    """(graphdef, params state of jax.ShapeDtypeStruct) without allocating (nnx.eval_shape)."""
+    model = nnx.eval_shape(lambda: Transformer(cfg, rngs=nnx.Rngs(params=0)))
+    return nnx.split(model, nnx.Param)
+
+
+def apply(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array, attn_mask: jax.Array | None = None,
+          *, positions: jax.Array | None = None, return_logits: bool = True, return_hidden: bool = False):
+    """Pure forward (see `Transformer.__call__`); safe under jax.jit / jax.grad w.r.t. `params`."""
+    return nnx.merge(graphdef, params)(tokens, attn_mask, positions=positions, return_logits=return_logits,
+                                       return_hidden=return_hidden)
+
+
+def final_hidden(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array,
+                 attn_mask: jax.Array | None = None, *, positions: jax.Array | None = None) -> jax.Array:
+    """hidden[B, L, D] after ln_f (the input of the head), in the compute dtype."""
+    return apply(graphdef, params, tokens, attn_mask, positions=positions, return_logits=False,
+                 return_hidden=True)
+
+
+def _get(params: Any, *path: str) -> jax.Array:
+    node = params
+    for p in path:
+        node = node[p]
+    return node.get_value() if isinstance(node, nnx.Variable) else node
+
+
+def project_logits(params: Any, hidden_btd: jax.Array, vocab_start: int, vocab_stop: int) -> jax.Array:
+    """hidden (already ln_f-normalised) @ head/kernel[:, start:stop] -> fp32[B, T, stop-start].
+
+    Equals `logits[..., start:stop]` of the full forward (same casting), without [B, T, V].
+    `params` is the params state (or its `nnx.to_pure_dict`).
+    """
+    kernel = _get(params, "head", "kernel")
+    if not 0 <= vocab_start < vocab_stop <= kernel.shape[-1]:
+        raise ValueError(f"project_logits: need 0 <= vocab_start < vocab_stop <= {kernel.shape[-1]}, "
+                         f"got [{vocab_start}, {vocab_stop})")
+    return _project(hidden_btd, kernel[:, vocab_start:vocab_stop])
+
+
+_LOGICAL_AXES: dict[str, tuple[str, ...]] = {
+    "wte/embedding": ("vocab", "embed"),
+    "blocks/attn_norm/scale": ("layers", "embed"),
+    "blocks/q_proj/kernel": ("layers", "embed", "heads"),
+    "blocks/k_proj/kernel": ("layers", "embed", "heads"),
+    "blocks/v_proj/kernel": ("layers", "embed", "heads"),
+    "blocks/attn_out/kernel": ("layers", "heads", "embed"),
+    "blocks/ff_norm/scale": ("layers", "embed"),
+    "blocks/ff_proj/kernel": ("layers", "embed", "mlp"),
+    "blocks/up_proj/kernel": ("layers", "embed", "mlp"),
+    "blocks/ff_out/kernel": ("layers", "mlp", "embed"),
+    "ln_f/scale": ("embed",),
+    "head/kernel": ("embed", "vocab"),
+}
+PARAM_PATHS: tuple[str, ...] = tuple(_LOGICAL_AXES)
+
+
+def _path_str(path) -> str:
+    names = []
+    for entry in path:
+        name = getattr(entry, "key", getattr(entry, "name", None))
+        if name is None:
+            name = getattr(entry, "idx", entry)
+        names.append(str(name))
+    if names and names[-1] == "value":  # nnx.Variable's own pytree child
+        names = names[:-1]
+    return "/".join(names)
+
+
+def param_logical_axes(params: Any) -> Any:
+    """Same structure as `params` (a params State, its pure dict, or an abstract State) with each
+    array replaced by a tuple of logical axis names. Map to PartitionSpecs with e.g.
+    `jax.tree.map(lambda ax: logical_to_spec(ax, rules), axes, is_leaf=lambda x: isinstance(x, tuple))`."""
+    def axes(path, leaf):
+        key = _path_str(path)
+        if key not in _LOGICAL_AXES:
+            raise ValueError(f"param_logical_axes: unknown parameter path {key!r}; expected one of {PARAM_PATHS}")
+        names = _LOGICAL_AXES[key]
+        if len(names) != len(leaf.shape):
+            raise ValueError(f"param_logical_axes: {key} has shape {tuple(leaf.shape)}, expected rank {len(names)}")
+        return names
+    return jax.tree_util.tree_map_with_path(axes, params)
+
+
+def count_params(params: Any) -> int:
+    """Number of scalars in a params tree (arrays or ShapeDtypeStructs)."""
+    return sum(math.prod(x.shape) for x in jax.tree.leaves(params))
