@@ -1,0 +1,232 @@
+"""The training loop: init (or resume), micro-steps with their objective multisets, optimizer updates,
+logging and checkpoints. `run(cfg, workdir)` is what `train.py` calls.
+
+One optimizer update = `optim.accum_steps` micro-steps; micro-step n holds the multiset A_n =
+schedule.at(n); each request in it is one micro-batch of its objective, weighted lambda_o / |A_n|
+(paper eq. stage1_loss), and the update applies the mean over micro-steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dynin_jax import model as model_lib
+from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts
+from dynin_jax.train import sharding as sh
+from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
+from dynin_jax.train.config import TrainConfig
+from dynin_jax.train.data_feed import BatchFeed, build_feed
+from dynin_jax.train.metrics import MetricsWriter
+from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer
+from dynin_jax.train.step import LossSettings, add_grads, make_apply_fn, make_grad_fn, zeros_like_tree
+
+log = logging.getLogger("dynin_jax.train")
+BATCH_KEYS = ("tokens", "attn_mask", "action_norm", "action_norm_valid")  # what the grad fns read
+
+
+@dataclasses.dataclass
+class TrainState:
+    params: Any
+    opt_state: Any
+    step: int  # completed optimizer updates
+
+
+@dataclasses.dataclass
+class Trainer:
+    """Holds everything one run needs; `train.loop.run` drives it."""
+
+    cfg: TrainConfig
+    workdir: str
+    mesh: Any = None
+
+    def __post_init__(self):
+        cfg = self.cfg
+        self.space = cfg.token_space()
+        self.model_cfg = cfg.model_config()
+        self.layouts = make_layouts(cfg.layout)
+        self.mesh = self.mesh or sh.make_mesh(cfg.mesh)
+        self.graphdef, self.abstract_params = model_lib.abstract_params(self.model_cfg)
+        self.tx = make_optimizer(cfg.optim)
+        self.lr = learning_rate_schedule(cfg.optim)
+        self.p_shard = sh.param_shardings(self.mesh, self.abstract_params,
+                                          model_lib.param_logical_axes(self.abstract_params))
+        abstract_opt = jax.eval_shape(self.tx.init, self.abstract_params)
+        self.o_shard = sh.opt_state_shardings(self.tx, abstract_opt, self.p_shard, self.mesh)
+        self.abstract_opt = jax.tree.map(
+            lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract_opt, self.o_shard)
+        self.abstract_params_sharded = jax.tree.map(
+            lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+            self.abstract_params, self.p_shard)
+        self.schedule = ObjectiveSchedule(cfg.objectives.exposure, cfg.objectives.requests_per_step)
+        self.settings = LossSettings(cfg.tokens.num_bins, cfg.objectives.bin_mae_beta,
+                                     cfg.objectives.mask_eps)
+        self.grad_fns = {obj: make_grad_fn(self.graphdef, self.layouts[obj], self.space, self.settings,
+                                           self.mesh, sh.ACTIVATION_RULES, self.p_shard)
+                         for obj in self.layouts}
+        self.apply_fn = make_apply_fn(self.tx, self.lr)
+        self.base_key = jax.random.key(cfg.run.seed + 1)
+        self.ckpt = Checkpointer(os.path.join(self.workdir, "checkpoints"), keep=cfg.run.keep)
+        self._feed: BatchFeed | None = None
+
+    # ---- state ---------------------------------------------------------------------------------
+    @property
+    def feed(self) -> BatchFeed:
+        if self._feed is None:
+            self._feed = build_feed(self.cfg, self.layouts)
+        return self._feed
+
+    def init_state(self, key: jax.Array) -> TrainState:
+        """Sharded init: params and optimizer state are created directly in their shardings."""
+        mcfg, tx = self.model_cfg, self.tx
+
+        def init(k):
+            _, params = model_lib.init(mcfg, k)
+            return params, tx.init(params)
+
+        params, opt_state = jax.jit(init, out_shardings=(self.p_shard, self.o_shard))(key)
+        return TrainState(params, opt_state, 0)
+
+    def restore_or_init(self) -> TrainState:
+        latest = self.ckpt.latest_step()
+        if latest is not None:
+            params, opt_state, meta = self.ckpt.restore(latest, self.abstract_params_sharded,
+                                                        self.abstract_opt)
+            self._check_compatible(meta, os.path.join(self.ckpt.directory, str(latest)))
+            log.info("resumed from %s/%d", self.ckpt.directory, latest)
+            return TrainState(params, opt_state, int(meta["step"]))
+        state = self.init_state(jax.random.key(self.cfg.run.seed))
+        if self.cfg.run.init_weights_from:
+            state.params = self.load_weights(self.cfg.run.init_weights_from)
+        return state
+
+    def load_weights(self, path: str):
+        """Weights-only load (Stage-1 segment 2): fresh optimizer state and schedule."""
+        directory, step = resolve_weights_path(path)
+        src = Checkpointer(directory, keep=10**6)
+        params, _, meta = src.restore(step, self.abstract_params_sharded)
+        self._check_compatible(meta, os.path.join(directory, str(step)), weights_only=True)
+        log.info("loaded weights from %s/%d", directory, step)
+        return params
+
+    def _check_compatible(self, meta: dict, where: str, weights_only: bool = False) -> None:
+        saved_space = meta.get("token_space")
+        if saved_space != self.space.to_dict():
+            raise CheckpointError(f"checkpoint {where} was written with token space {saved_space}, "
+                                  f"this run uses {self.space.to_dict()}")
+        if not weights_only and meta.get("config", {}).get("model") != self.cfg.to_dict()["model"]:
+            raise CheckpointError(f"checkpoint {where} model config {meta.get('config', {}).get('model')} "
+                                  f"differs from this run's {self.cfg.to_dict()['model']}")
+
+    def meta(self, state: TrainState) -> dict:
+        return {"step": state.step, "micro_step": state.step * self.cfg.optim.accum_steps,
+                "config": self.cfg.to_dict(), "token_space": self.space.to_dict(),
+                "model_config": dataclasses.asdict(self.model_cfg),
+                "action_stats": {k: v.to_dict() for k, v in self.feed.action_stats.items()},
+                "versions": {"jax": jax.__version__}}
+
+    def save(self, state: TrainState) -> None:
+        self.ckpt.save(state.step, state.params, state.opt_state, self.meta(state))
+
+    # ---- one optimizer update ------------------------------------------------------------------
+    def train_step(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        """One optimizer update. Metrics: per objective the mean over its requests, plus grad_norm, lr."""
+        cfg = self.cfg
+        accum = cfg.optim.accum_steps
+        grads = None
+        per_obj: dict[str, list[dict]] = {}
+        for a in range(accum):
+            n = state.step * accum + a
+            requests = self.schedule.at(n)
+            for r, obj in enumerate(requests):
+                host = self.feed.batch(obj, n, r)
+                batch = sh.shard_batch({k: host[k] for k in BATCH_KEYS}, self.mesh)
+                weight = np.float32(cfg.objectives.lambda_of(obj) / len(requests) / accum)
+                g, m = self.grad_fns[obj](state.params, batch, self.base_key, np.int32(n),
+                                          np.int32(r), weight)
+                grads = g if grads is None else add_grads(grads, g)
+                per_obj.setdefault(obj.value, []).append(m)
+        params, opt_state, metrics = self.apply_fn(state.params, state.opt_state, grads,
+                                                   np.int32(state.step))
+        for obj, ms in per_obj.items():
+            for k in ms[0]:
+                metrics[f"{obj}/{k}"] = [m[k] for m in ms]
+        return TrainState(params, opt_state, state.step + 1), metrics
+
+
+class MetricsWindow:
+    """Averages metrics over the steps between two log lines (an objective with low exposure, such
+    as TU at 5%, need not appear in every update)."""
+
+    def __init__(self):
+        self.values: dict[str, list] = {}
+        self.steps = 0
+
+    def add(self, metrics: dict) -> None:
+        self.steps += 1
+        for k, v in metrics.items():
+            self.values.setdefault(k, []).extend(v if isinstance(v, list) else [v])
+
+    def mean(self) -> dict[str, float]:
+        host = jax.device_get(self.values)
+        self.values, self.steps = {}, 0
+        return {k: float(np.mean(np.asarray(v, np.float64))) for k, v in host.items()}
+
+
+def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
+    """Train until `run.max_steps` optimizer updates; returns the last logged metrics."""
+    os.makedirs(workdir, exist_ok=True)
+    trainer = Trainer(cfg, workdir)
+    with open(os.path.join(workdir, "config.json.tmp"), "w") as f:
+        json.dump(cfg.to_dict(), f, indent=2)
+    os.replace(os.path.join(workdir, "config.json.tmp"), os.path.join(workdir, "config.json"))
+    state = trainer.restore_or_init()
+    n_params = model_lib.count_params(state.params)
+    log.info("model %s: %.2fM params; mesh %s", cfg.model.preset, n_params / 1e6, dict(trainer.mesh.shape))
+    writer = MetricsWriter(workdir, tensorboard=cfg.run.tensorboard and jax.process_index() == 0)
+    tokens_per_update = sum(
+        trainer.layouts[o].length for a in range(cfg.optim.accum_steps)
+        for o in trainer.schedule.at(a)) * cfg.data.batch_size
+    bar = None
+    if cfg.run.progress and jax.process_index() == 0:
+        from tqdm import tqdm
+        bar = tqdm(total=cfg.run.max_steps, initial=state.step, desc="train", unit="step",
+                   dynamic_ncols=True)
+    last: dict[str, Any] = {}
+    window = MetricsWindow()
+    t0 = time.perf_counter()
+    try:
+        while state.step < cfg.run.max_steps:
+            state, step_metrics = trainer.train_step(state)
+            window.add(step_metrics)
+            if state.step % cfg.run.log_every == 0 or state.step == cfg.run.max_steps:
+                n_steps = window.steps
+                metrics = window.mean()
+                dt = (time.perf_counter() - t0) / n_steps
+                loss_terms = [float(v) for k, v in metrics.items() if k.endswith("/loss")]
+                if not all(np.isfinite(loss_terms)):
+                    raise FloatingPointError(f"non-finite loss at step {state.step}: {metrics}")
+                metrics.update(step_time_s=dt, tokens_per_s=tokens_per_update / max(dt, 1e-9))
+                last = writer.write(state.step, metrics)
+                if bar is not None:
+                    bar.set_postfix({k.replace("/loss", ""): f"{v:.3f}" for k, v in metrics.items()
+                                     if k.endswith("/loss")})
+                t0 = time.perf_counter()
+            if state.step % cfg.run.save_every == 0 or state.step == cfg.run.max_steps:
+                trainer.save(state)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        trainer.ckpt.close()
+        writer.close()
+        if bar is not None:
+            bar.close()
+    return last

@@ -1,0 +1,105 @@
+"""Jitted pieces of one optimizer update: a gradient function per objective layout, gradient
+accumulation and the optimizer apply. Each objective has a static layout, so each jits once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from dynin_jax import model as model_lib
+from dynin_jax.model.partitioning import activation_sharding
+from dynin_jax.objectives import (LayoutSpec, Objective, corrupt, expected_bin_mae, mdm_loss,
+                                  target_vocab_range)
+from dynin_jax.tokens import TokenSpace
+
+
+@dataclasses.dataclass(frozen=True)
+class LossSettings:
+    num_bins: int
+    bin_mae_beta: float
+    mask_eps: float
+
+
+def request_loss(graphdef, params, batch, key, layout: LayoutSpec, space: TokenSpace,
+                 settings: LossSettings):
+    """Loss of one objective request (paper eq. stage1_loss inner term) and its metrics.
+
+    batch: tokens int32[B, L], attn_mask bool[B, L], action_norm f32[B, action_len],
+      action_norm_valid bool[B] (False where an example carries no normalized action target).
+    Returns (L_MDM + 1[PO] beta L_bin, metrics).
+    """
+    target = layout.target
+    sl = slice(target.start, target.start + target.length)
+    vs, ve = target_vocab_range(layout, space, settings.num_bins)
+    c = corrupt(key, batch["tokens"], layout, space.mask_id, eps=settings.mask_eps)
+    hidden = model_lib.apply(graphdef, params, c.tokens, batch["attn_mask"], return_logits=False,
+                             return_hidden=True)
+    logits = model_lib.project_logits(params, hidden[:, sl], vs, ve)
+    labels = batch["tokens"][:, sl] - vs
+    loss_mask = c.loss_mask[:, sl]
+    mdm = mdm_loss(logits, labels, loss_mask, c.rho)
+    correct = (jnp.argmax(logits, -1) == labels) & loss_mask
+    metrics = {"mdm": mdm, "acc": correct.sum() / jnp.maximum(loss_mask.sum(), 1)}
+    total = mdm
+    if layout.objective == Objective.PO and settings.bin_mae_beta > 0:
+        valid = loss_mask & batch["action_norm_valid"][:, None]
+        bin_mae = expected_bin_mae(logits, batch["action_norm"], valid)
+        metrics["bin_mae"] = bin_mae
+        total = total + settings.bin_mae_beta * bin_mae
+    metrics["loss"] = total
+    return total, metrics
+
+
+def make_grad_fn(graphdef, layout: LayoutSpec, space: TokenSpace, settings: LossSettings,
+                 mesh=None, activation_rules=None, param_shardings=None) -> Callable:
+    """(params, batch, key, micro_step, request, weight) -> (grads * weight, metrics), jitted once
+    per layout. The masking key is fold_in(fold_in(key, micro_step), request), derived on device.
+
+    With a mesh, calls run inside `activation_sharding` so the model's logical activation
+    constraints are placed when the function is traced."""
+
+    def fn(params, batch, key, micro_step, request, weight):
+        key = jax.random.fold_in(jax.random.fold_in(key, micro_step), request)
+
+        def loss(p):
+            total, metrics = request_loss(graphdef, p, batch, key, layout, space, settings)
+            return weight * total, metrics
+        (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(params)
+        return grads, metrics
+
+    kw = {}
+    if param_shardings is not None:
+        kw["out_shardings"] = (param_shardings, None)
+    jitted = jax.jit(fn, **kw)
+    if mesh is None:
+        return jitted
+
+    def call(*args):
+        with activation_sharding(mesh, activation_rules):
+            return jitted(*args)
+    return call
+
+
+add_grads = jax.jit(lambda acc, g: jax.tree.map(jnp.add, acc, g), donate_argnums=0)
+
+
+def zeros_like_tree(tree):
+    return jax.tree.map(jnp.zeros_like, tree)
+
+
+def make_apply_fn(tx: optax.GradientTransformation, lr_schedule: optax.Schedule) -> Callable:
+    """jit((params, opt_state, grads, step) -> (params, opt_state, {grad_norm, lr})), donating the
+    params and optimizer state (the grads have no output of their shape left to alias)."""
+
+    def fn(params, opt_state, grads, step):
+        gnorm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, {"grad_norm": gnorm,
+                                                                 "lr": lr_schedule(step)}
+
+    return jax.jit(fn, donate_argnums=(0, 1))

@@ -1,0 +1,55 @@
+"""Train Dynin-Robotics in JAX.
+
+  python train.py --config configs/stage1_oxe.py:tiny --workdir runs/tiny
+  python train.py --config configs/stage1_oxe.py --config.optim.peak_lr=1e-5 --workdir runs/x
+
+Multi-host: set --coordinator/--num_processes/--process_id (or the usual cluster environment);
+`jax.distributed.initialize` runs before anything touches a device.
+"""
+
+import logging
+import os
+import sys
+
+from absl import app, flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/stage1_oxe.py:tiny",
+                                          "Config file, optionally with :variant.")
+_WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Output directory (checkpoints, metrics).")
+_COORD = flags.DEFINE_string("coordinator", None, "host:port of process 0 for multi-host runs.")
+_NPROC = flags.DEFINE_integer("num_processes", None, "Number of processes (multi-host).")
+_PID = flags.DEFINE_integer("process_id", None, "This process's index (multi-host).")
+_DIST = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() from the environment.")
+
+# XLA flags for GPU runs (jax_stack.md: accepted by jaxlib 0.11.2; unknown flags abort XLA).
+GPU_XLA_FLAGS = ("--xla_gpu_enable_latency_hiding_scheduler=true --xla_gpu_enable_triton_gemm=false "
+                 "--xla_gpu_enable_highest_priority_async_stream=true")
+
+
+def main(argv):
+    del argv
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    logging.getLogger("absl").setLevel(logging.WARNING)  # Orbax logs every save step at INFO
+    cfg_dict = _CONFIG.value.to_dict()
+    if cfg_dict.get("model", {}).get("attention_impl") == "cudnn" and "XLA_FLAGS" not in os.environ:
+        os.environ["XLA_FLAGS"] = GPU_XLA_FLAGS
+    import jax
+    if _COORD.value or _DIST.value:
+        jax.distributed.initialize(coordinator_address=_COORD.value, num_processes=_NPROC.value,
+                                   process_id=_PID.value)
+    from dynin_jax.train import config as config_lib
+    from dynin_jax.train.loop import run
+    cfg = config_lib.from_dict(cfg_dict)
+    if cfg.model.attention_impl == "cudnn" and jax.default_backend() != "gpu":
+        logging.warning("attention_impl='cudnn' needs a GPU; using 'xla' on %s", jax.default_backend())
+        cfg = config_lib.from_dict({**cfg.to_dict(), "model": {**cfg.to_dict()["model"], "attention_impl": "xla"}})
+    logging.info("jax %s on %s: %d devices, %d processes", jax.__version__, jax.default_backend(),
+                 jax.device_count(), jax.process_count())
+    last = run(cfg, _WORKDIR.value)
+    print({k: v for k, v in last.items() if k.endswith("/loss") or k == "step"})
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    app.run(main)
