@@ -74,6 +74,7 @@ class OptimSection:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     accum_steps: int = 8
+    offload_opt_state: bool = False  # keep Adam moments in pinned host memory between updates
 
     def __post_init__(self):
         if self.accum_steps < 1:

@@ -60,7 +60,9 @@ class Trainer:
         self.p_shard = sh.param_shardings(self.mesh, self.abstract_params,
                                           model_lib.param_logical_axes(self.abstract_params))
         abstract_opt = jax.eval_shape(self.tx.init, self.abstract_params)
-        self.o_shard = sh.opt_state_shardings(self.tx, abstract_opt, self.p_shard, self.mesh)
+        offload = cfg.optim.offload_opt_state
+        self.o_shard = sh.opt_state_shardings(self.tx, abstract_opt, self.p_shard, self.mesh,
+                                              memory_kind="pinned_host" if offload else None)
         self.abstract_opt = jax.tree.map(
             lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract_opt, self.o_shard)
         self.abstract_params_sharded = jax.tree.map(
@@ -72,7 +74,8 @@ class Trainer:
         self.grad_fns = {obj: make_grad_fn(self.graphdef, self.layouts[obj], self.space, self.settings,
                                            self.mesh, sh.ACTIVATION_RULES, self.p_shard)
                          for obj in self.layouts}
-        self.apply_fn = make_apply_fn(self.tx, self.lr)
+        self.apply_fn = make_apply_fn(self.tx, self.lr, opt_shardings=self.o_shard,
+                                      offload_opt_state=offload)
         self.base_key = jax.random.key(cfg.run.seed + 1)
         self.ckpt = Checkpointer(os.path.join(self.workdir, "checkpoints"), keep=cfg.run.keep)
         self._feed: BatchFeed | None = None

@@ -77,12 +77,17 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
-def opt_state_shardings(tx, abstract_opt_state, p_shardings, mesh: Mesh):
-    """Adam moments follow their parameter's sharding; counters are replicated."""
+def opt_state_shardings(tx, abstract_opt_state, p_shardings, mesh: Mesh, *,
+                        memory_kind: str | None = None):
+    """Adam moments follow their parameter's sharding; counters are replicated.
+    memory_kind='pinned_host' places the whole state in host memory (optimizer-state offload)."""
     import optax
-    return optax.tree_map_params(tx, lambda _, s: s, abstract_opt_state, p_shardings,
-                                 transform_non_params=lambda _: replicated(mesh),
-                                 is_leaf=lambda x: isinstance(x, NamedSharding))
+    out = optax.tree_map_params(tx, lambda _, s: s, abstract_opt_state, p_shardings,
+                                transform_non_params=lambda _: replicated(mesh),
+                                is_leaf=lambda x: isinstance(x, NamedSharding))
+    if memory_kind is not None:
+        out = jax.tree.map(lambda s: s.with_memory_kind(memory_kind), out)
+    return out
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:

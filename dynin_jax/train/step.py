@@ -82,6 +82,7 @@ def make_grad_fn(graphdef, layout: LayoutSpec, space: TokenSpace, settings: Loss
     def call(*args):
         with activation_sharding(mesh, activation_rules):
             return jitted(*args)
+    call.jitted = jitted  # for .lower(...) (memory reports); lower inside activation_sharding
     return call
 
 
@@ -92,14 +93,28 @@ def zeros_like_tree(tree):
     return jax.tree.map(jnp.zeros_like, tree)
 
 
-def make_apply_fn(tx: optax.GradientTransformation, lr_schedule: optax.Schedule) -> Callable:
+def make_apply_fn(tx: optax.GradientTransformation, lr_schedule: optax.Schedule, *,
+                  opt_shardings=None, offload_opt_state: bool = False) -> Callable:
     """jit((params, opt_state, grads, step) -> (params, opt_state, {grad_norm, lr})), donating the
-    params and optimizer state (the grads have no output of their shape left to alias)."""
+    params and optimizer state (the grads have no output of their shape left to alias).
+
+    offload_opt_state: the optimizer state lives in pinned host memory between updates
+    (`opt_shardings` carry memory_kind='pinned_host'); it is moved to the device for the update
+    and back, trading PCIe traffic for device memory.
+    """
 
     def fn(params, opt_state, grads, step):
+        if offload_opt_state:
+            opt_state = jax.device_put(opt_state, jax.tree.map(
+                lambda s: s.with_memory_kind("device"), opt_shardings))
         gnorm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, {"grad_norm": gnorm,
                                                                  "lr": lr_schedule(step)}
 
-    return jax.jit(fn, donate_argnums=(0, 1))
+    kw = {}
+    if offload_opt_state:
+        if opt_shardings is None:
+            raise ValueError("offload_opt_state=True needs opt_shardings (pinned_host NamedShardings)")
+        kw["out_shardings"] = (None, opt_shardings, None)
+    return jax.jit(fn, donate_argnums=(0, 1), **kw)

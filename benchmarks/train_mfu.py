@@ -1,0 +1,127 @@
+"""Training throughput and MFU of the real train step (grad of `request_loss` + AdamW apply).
+
+  python benchmarks/train_mfu.py --preset 1b --seq 2048 --batch 8            # one GPU, bf16, cuDNN
+  python benchmarks/train_mfu.py --preset tiny --seq 256 --batch 2 --dtype float32 --attention xla   # CPU smoke
+
+Prints one JSON line per objective layout and one for the mixed schedule (PO:WM:TU:GP 0.65:0.20:0.05:0.10,
+4 requests per micro-step, apply included). MFU = model FLOPs (3 x forward, full bidirectional
+attention, head on the target span; remat recomputation not counted) / step time / peak.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks.common import emit, forward_flops, layout_for_seq, random_batch  # noqa: E402
+from dynin_jax import model as model_lib  # noqa: E402
+from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, target_vocab_range  # noqa: E402
+from dynin_jax.tokens import TokenSpace  # noqa: E402
+from dynin_jax.train.config import OptimSection  # noqa: E402
+from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer  # noqa: E402
+from dynin_jax.train.step import LossSettings, add_grads, make_apply_fn, make_grad_fn  # noqa: E402
+
+
+def timed(fn, iters: int) -> list[float]:
+    out = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--seq", type=int, default=256)
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--dtype", default="bfloat16")
+    p.add_argument("--attention", default="cudnn" if jax.default_backend() == "gpu" else "xla")
+    p.add_argument("--remat", default="minimal")
+    p.add_argument("--iters", type=int, default=5)
+    p.add_argument("--peak-tflops", type=float, default=989.0, help="dense bf16 peak per device")
+    p.add_argument("--objectives", default="po,wm,gp,tu,mixed")
+    p.add_argument("--space", default=None, help="token space (default: dynin_omni, tiny for the tiny preset)")
+    args = p.parse_args()
+
+    space = TokenSpace.by_name(args.space or ("tiny" if args.preset == "tiny" else "dynin_omni"))
+    num_bins = min(256, space.action_size)
+    mcfg = model_lib.ModelConfig.preset(args.preset, space.total, dtype=args.dtype, attention_impl=args.attention,
+                                        remat_policy=args.remat, scan_layers=True, max_seq_len=max(4096, args.seq))
+    lcfg = layout_for_seq(args.seq)
+    layouts = make_layouts(lcfg)
+    settings = LossSettings(num_bins, 0.2, 1e-3)
+    tx = make_optimizer(OptimSection(peak_lr=1e-5, warmup_steps=10, total_steps=1000))
+    graphdef, params = model_lib.init(mcfg, jax.random.key(0))
+    opt_state = jax.jit(tx.init)(params)
+    apply_fn = make_apply_fn(tx, learning_rate_schedule(OptimSection(peak_lr=1e-5, warmup_steps=10, total_steps=1000)))
+    n_params = model_lib.count_params(params)
+    dev = jax.devices()[0]
+    common = dict(device=dev.device_kind, backend=jax.default_backend(), jax=jax.__version__, preset=args.preset,
+                  params=n_params, batch=args.batch, dtype=args.dtype, attention=args.attention, remat=args.remat)
+    key = jax.random.key(1)
+    grad_fns, batches, flops = {}, {}, {}
+    for obj in Objective:
+        layout = layouts[obj]
+        vs, ve = target_vocab_range(layout, space, num_bins)
+        grad_fns[obj] = make_grad_fn(graphdef, layout, space, settings)
+        batches[obj] = jax.device_put(random_batch(obj, layouts, lcfg, space, num_bins, args.batch, seed=int(obj == Objective.WM)))
+        flops[obj] = 3 * args.batch * forward_flops(mcfg, layout.length, layout.target.length, ve - vs)
+
+    wanted = args.objectives.split(",")
+    w = np.float32(1.0)
+    for obj in Objective:
+        if obj.value not in wanted:
+            continue
+        fn = grad_fns[obj]
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(params, batches[obj], key, np.int32(0), np.int32(0), w))
+        compile_s = time.perf_counter() - t0
+        times = timed(lambda: fn(params, batches[obj], key, np.int32(0), np.int32(0), w), args.iters)
+        t = statistics.median(times)
+        L = layouts[obj].length
+        emit({**common, "bench": "train_grad", "objective": obj.value, "seq": L, "step_ms": 1e3 * t,
+              "tokens_per_s": args.batch * L / t, "tflops_per_device": flops[obj] / t / 1e12,
+              "mfu": flops[obj] / t / (args.peak_tflops * 1e12),
+              "compile_s": compile_s, "times_ms": [round(1e3 * x, 2) for x in times]})
+
+    if "mixed" in wanted:
+        sched = ObjectiveSchedule({"po": 0.65, "wm": 0.20, "tu": 0.05, "gp": 0.10}, 4)
+
+        def update(params, opt_state, n):
+            grads = None
+            for r, obj in enumerate(sched.at(n)):
+                g, _ = grad_fns[obj](params, batches[obj], key, np.int32(n), np.int32(r), np.float32(0.25))
+                grads = g if grads is None else add_grads(grads, g)
+            return apply_fn(params, opt_state, grads, np.int32(n))
+
+        params, opt_state, _ = update(params, opt_state, 0)  # warm-up (apply compile)
+        total_t, total_tok, total_flops = 0.0, 0, 0.0
+        period = len(sched.period) // 4  # updates per schedule period
+        times = []
+        for n in range(1, 1 + max(args.iters, period)):
+            t0 = time.perf_counter()
+            params, opt_state, m = update(params, opt_state, n)
+            jax.block_until_ready(m)
+            dt = time.perf_counter() - t0
+            times.append(dt)
+            total_t += dt
+            total_tok += sum(args.batch * layouts[o].length for o in sched.at(n))
+            total_flops += sum(flops[o] for o in sched.at(n))
+        emit({**common, "bench": "train_update_mixed", "requests_per_update": 4, "updates": len(times),
+              "update_ms": 1e3 * total_t / len(times), "tokens_per_s": total_tok / total_t,
+              "tflops_per_device": total_flops / total_t / 1e12,
+              "mfu": total_flops / total_t / (args.peak_tflops * 1e12)})
+
+
+if __name__ == "__main__":
+    main()
