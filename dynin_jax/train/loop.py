@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dynin_jax import model as model_lib
-from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts
+from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, mixture_loss
 from dynin_jax.train import sharding as sh
 from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
 from dynin_jax.train.config import TrainConfig
@@ -31,6 +31,7 @@ from dynin_jax.train.step import LossSettings, add_grads, make_apply_fn, make_gr
 
 log = logging.getLogger("dynin_jax.train")
 BATCH_KEYS = ("tokens", "attn_mask", "action_norm", "action_norm_valid")  # what the grad fns read
+MICRO_STEPS = "_micro_steps"  # per micro-step [(objective, mdm, bin_mae)], for the mixture loss
 
 
 @dataclasses.dataclass
@@ -146,9 +147,11 @@ class Trainer:
         accum = cfg.optim.accum_steps
         grads = None
         per_obj: dict[str, list[dict]] = {}
+        micro_steps = []
         for a in range(accum):
             n = state.step * accum + a
             requests = self.schedule.at(n)
+            micro_steps.append([])
             for r, obj in enumerate(requests):
                 host = self.feed.batch(obj, n, r)
                 batch = sh.shard_batch({k: host[k] for k in BATCH_KEYS}, self.mesh)
@@ -157,31 +160,45 @@ class Trainer:
                                           np.int32(r), weight)
                 grads = g if grads is None else add_grads(grads, g)
                 per_obj.setdefault(obj.value, []).append(m)
+                micro_steps[-1].append((obj, m["mdm"], m.get("bin_mae")))
         params, opt_state, metrics = self.apply_fn(state.params, state.opt_state, grads,
                                                    np.int32(state.step))
         for obj, ms in per_obj.items():
             for k in ms[0]:
                 metrics[f"{obj}/{k}"] = [m[k] for m in ms]
+        metrics[MICRO_STEPS] = micro_steps
         return TrainState(params, opt_state, state.step + 1), metrics
 
 
 class MetricsWindow:
     """Averages metrics over the steps between two log lines (an objective with low exposure, such
-    as TU at 5%, need not appear in every update)."""
+    as TU at 5%, need not appear in every update). `loss` is the mixture loss of paper eq.
+    stage1_loss averaged over the window's micro-steps (computed on host at log time)."""
 
-    def __init__(self):
+    def __init__(self, lambdas: dict | None = None, beta: float = 0.0):
+        self.lambdas = lambdas or {o: 1.0 for o in Objective}
+        self.beta = beta
         self.values: dict[str, list] = {}
+        self.micro_steps: list = []
         self.steps = 0
 
     def add(self, metrics: dict) -> None:
         self.steps += 1
         for k, v in metrics.items():
-            self.values.setdefault(k, []).extend(v if isinstance(v, list) else [v])
+            if k == MICRO_STEPS:
+                self.micro_steps.extend(v)
+            else:
+                self.values.setdefault(k, []).extend(v if isinstance(v, list) else [v])
 
     def mean(self) -> dict[str, float]:
-        host = jax.device_get(self.values)
-        self.values, self.steps = {}, 0
-        return {k: float(np.mean(np.asarray(v, np.float64))) for k, v in host.items()}
+        host, micro = jax.device_get((self.values, self.micro_steps))
+        self.values, self.micro_steps, self.steps = {}, [], 0
+        out = {k: float(np.mean(np.asarray(v, np.float64))) for k, v in host.items()}
+        if micro:
+            out["loss"] = float(np.mean([
+                mixture_loss([(o, float(mdm), None if b is None else float(b)) for o, mdm, b in reqs],
+                             self.lambdas, self.beta) for reqs in micro]))
+        return out
 
 
 def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
@@ -204,7 +221,8 @@ def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
         bar = tqdm(total=cfg.run.max_steps, initial=state.step, desc="train", unit="step",
                    dynamic_ncols=True)
     last: dict[str, Any] = {}
-    window = MetricsWindow()
+    window = MetricsWindow({o: cfg.objectives.lambda_of(o) for o in Objective},
+                           cfg.objectives.bin_mae_beta)
     t0 = time.perf_counter()
     try:
         while state.step < cfg.run.max_steps:

@@ -128,3 +128,14 @@ def test_sharded_update_equals_unsharded(tmp_path):
         np.testing.assert_allclose(m1[k], m8[k], rtol=2e-4, atol=1e-6, err_msg=k)
     for x, y in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s8.params)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-6)
+
+
+def test_metrics_window_mixture_loss_hand_computed():
+    from dynin_jax.objectives import Objective as O
+    w = MetricsWindow({O.PO: 1.0, O.WM: 0.2, O.GP: 0.2, O.TU: 0.05}, beta=0.2)
+    w.add({"po/mdm": [2.0], "_micro_steps": [[(O.PO, 2.0, 0.5), (O.WM, 1.0, None)], [(O.GP, 3.0, None)]]})
+    w.add({"po/mdm": [4.0], "_micro_steps": [[(O.TU, 2.0, None)]]})
+    out = w.mean()
+    # micro-steps: (1*(2 + 0.2*0.5) + 0.2*1)/2 = 1.15 ; 0.2*3 = 0.6 ; 0.05*2 = 0.1
+    assert out["loss"] == pytest.approx((1.15 + 0.6 + 0.1) / 3)
+    assert out["po/mdm"] == pytest.approx(3.0) and w.steps == 0
