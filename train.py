@@ -22,18 +22,14 @@ _NPROC = flags.DEFINE_integer("num_processes", None, "Number of processes (multi
 _PID = flags.DEFINE_integer("process_id", None, "This process's index (multi-host).")
 _DIST = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() from the environment.")
 
-# XLA flags for GPU runs (jax_stack.md: accepted by jaxlib 0.11.2; unknown flags abort XLA).
-GPU_XLA_FLAGS = ("--xla_gpu_enable_latency_hiding_scheduler=true --xla_gpu_enable_triton_gemm=false "
-                 "--xla_gpu_enable_highest_priority_async_stream=true")
-
 
 def main(argv):
     del argv
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)  # Orbax logs every save step at INFO
     cfg_dict = _CONFIG.value.to_dict()
-    if cfg_dict.get("model", {}).get("attention_impl") == "cudnn" and "XLA_FLAGS" not in os.environ:
-        os.environ["XLA_FLAGS"] = GPU_XLA_FLAGS
+    from dynin_jax.train.launch import set_gpu_xla_flags
+    set_gpu_xla_flags()  # before JAX initialises its backend
     import jax
     if _COORD.value or _DIST.value:
         jax.distributed.initialize(coordinator_address=_COORD.value, num_processes=_NPROC.value,

@@ -18,6 +18,10 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from dynin_jax.train.launch import set_gpu_xla_flags  # noqa: E402
+
+set_gpu_xla_flags()
+
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
