@@ -6,6 +6,7 @@ this module is the single place where they meet mesh axes (MaxText style).
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any, Sequence
 
@@ -31,7 +32,8 @@ ACTIVATION_RULES: tuple[tuple[str, Any], ...] = (
 
 
 def mesh_shape(cfg: MeshSection, num_devices: int) -> tuple[int, int, int]:
-    """Resolve -1 (fill) entries so the product equals the number of devices."""
+    """Resolve a -1 (fill) entry so the product equals the number of devices. Without -1 the
+    product may be smaller than the device count: the mesh then uses the first devices."""
     sizes = [cfg.data, cfg.fsdp, cfg.tensor]
     if sum(s == -1 for s in sizes) > 1:
         raise ValueError(f"mesh: at most one of data/fsdp/tensor may be -1, got {sizes}")
@@ -43,8 +45,8 @@ def mesh_shape(cfg: MeshSection, num_devices: int) -> tuple[int, int, int]:
             raise ValueError(f"mesh: {num_devices} devices are not divisible by the fixed axes "
                              f"product {fixed} (data/fsdp/tensor={sizes})")
         sizes[sizes.index(-1)] = num_devices // fixed
-    if math.prod(sizes) != num_devices:
-        raise ValueError(f"mesh data*fsdp*tensor={math.prod(sizes)} != {num_devices} devices "
+    if math.prod(sizes) > num_devices:
+        raise ValueError(f"mesh data*fsdp*tensor={math.prod(sizes)} > {num_devices} devices "
                          f"(data/fsdp/tensor={sizes})")
     return tuple(sizes)
 
@@ -52,7 +54,11 @@ def mesh_shape(cfg: MeshSection, num_devices: int) -> tuple[int, int, int]:
 def make_mesh(cfg: MeshSection, devices: Sequence[jax.Device] | None = None) -> Mesh:
     devices = list(devices if devices is not None else jax.devices())
     shape = mesh_shape(cfg, len(devices))
-    return Mesh(np.asarray(devices).reshape(shape), MESH_AXES, axis_types=(AxisType.Auto,) * 3)
+    n = math.prod(shape)
+    if n < len(devices):
+        logging.getLogger("dynin_jax.train").warning(
+            "mesh %s uses %d of %d devices (set a size to -1 to fill)", shape, n, len(devices))
+    return Mesh(np.asarray(devices[:n]).reshape(shape), MESH_AXES, axis_types=(AxisType.Auto,) * 3)
 
 
 def _fit_spec(spec: P, shape: tuple[int, ...], mesh: Mesh) -> P:

@@ -66,13 +66,13 @@ def test_cross_field_checks_name_both_fields():
 
 
 @pytest.mark.parametrize("sizes, n, expected", [
-    ((-1, 1, 1), 8, (8, 1, 1)), ((1, -1, 2), 8, (1, 4, 2)), ((2, 2, 2), 8, (2, 2, 2)), ((1, 1, 1), 1, (1, 1, 1))])
+    ((-1, 1, 1), 8, (8, 1, 1)), ((1, 1, 1), 8, (1, 1, 1)), ((2, 2, 1), 8, (2, 2, 1)), ((1, -1, 2), 8, (1, 4, 2)), ((2, 2, 2), 8, (2, 2, 2)), ((1, 1, 1), 1, (1, 1, 1))])
 def test_mesh_fill(sizes, n, expected):
     assert mesh_shape(config_lib.MeshSection(*sizes), n) == expected
 
 
 @pytest.mark.parametrize("sizes, match", [((-1, -1, 1), "at most one"), ((3, -1, 1), "not divisible"),
-                                          ((2, 2, 1), "!= 8 devices"), ((0, 1, 1), "positive")])
+                                          ((4, 4, 1), "16 > 8 devices"), ((0, 1, 1), "positive")])
 def test_mesh_errors(sizes, match):
     with pytest.raises(ValueError, match=match):
         mesh_shape(config_lib.MeshSection(*sizes), 8)

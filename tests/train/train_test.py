@@ -22,6 +22,7 @@ def tiny_cfg(accum_steps=2, **run_overrides):
     d["data"].update(num_episodes=64, batch_size=8)
     d["optim"].update(warmup_steps=5, total_steps=40, accum_steps=accum_steps)
     d["run"].update(max_steps=40, log_every=10, save_every=20, tensorboard=False, progress=False)
+    d["mesh"] = {"data": 1, "fsdp": 1, "tensor": 1}  # one device; the 8-device case is its own test
     d["run"].update(run_overrides)
     return config_lib.from_dict(d)
 
@@ -110,8 +111,8 @@ def test_weights_only_load_resets_optimizer(trained, tmp_path):
 def test_sharded_update_equals_unsharded(tmp_path):
     assert jax.device_count() == 8, "conftest sets 8 fake CPU devices"
     cfg = tiny_cfg(max_steps=1)
-    one = Trainer(cfg, str(tmp_path / "one"), mesh=sh.make_mesh(config_lib.MeshSection(1, 1, 1),
-                                                                 jax.devices()[:1]))
+    one = Trainer(cfg, str(tmp_path / "one"))
+    assert one.mesh.devices.size == 1
     eight = Trainer(cfg, str(tmp_path / "eight"), mesh=sh.make_mesh(config_lib.MeshSection(2, 2, 2)))
     s1 = one.init_state(jax.random.key(0))
     s8 = eight.init_state(jax.random.key(0))
