@@ -1,6 +1,7 @@
 """The masked-diffusion transformer backbone (SPEC §1): config presets, pure forward, sharding hooks."""
 
 from dynin_jax.model.config import PRESETS, ModelConfig
+from dynin_jax.model.kv_cache import KVCache, take_positions
 from dynin_jax.model.partitioning import activation_sharding, constrain, logical_to_spec
 from dynin_jax.model.remat import REMAT_POLICIES
 from dynin_jax.model.transformer import (
@@ -10,6 +11,8 @@ from dynin_jax.model.transformer import (
     apply,
     count_params,
     final_hidden,
+    forward_with_context,
+    forward_with_kv,
     init,
     init_params,
     param_logical_axes,
@@ -17,7 +20,8 @@ from dynin_jax.model.transformer import (
 )
 
 __all__ = [
-    "PARAM_PATHS", "PRESETS", "REMAT_POLICIES", "ModelConfig", "Transformer", "abstract_params",
-    "activation_sharding", "apply", "constrain", "count_params", "final_hidden", "init", "init_params",
-    "logical_to_spec", "param_logical_axes", "project_logits",
+    "KVCache", "PARAM_PATHS", "PRESETS", "REMAT_POLICIES", "ModelConfig", "Transformer", "abstract_params",
+    "activation_sharding", "apply", "constrain", "count_params", "final_hidden", "forward_with_context",
+    "forward_with_kv", "init", "init_params", "logical_to_spec", "param_logical_axes", "project_logits",
+    "take_positions",
 ]

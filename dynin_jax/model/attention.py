@@ -41,3 +41,67 @@ def dot_product_attention(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Arra
     out = jax.nn.dot_product_attention(q_btnh, k_bsnh, v_bsnh, scale=scale,
                                        mask=valid[:, None, None, :], implementation="xla")
     return jnp.where(valid[:, :, None, None], out, jnp.zeros((), out.dtype))
+
+
+def attention_with_context(q_btnh: jax.Array, k_btnh: jax.Array, v_btnh: jax.Array, valid_bt: jax.Array | None,
+                           k_ctx_bcnh: jax.Array, v_ctx_bcnh: jax.Array, valid_ctx_bc: jax.Array | None,
+                           impl: str = "xla") -> jax.Array:
+    """T queries attend to C cached context keys plus their own T keys (non-causal, scale 1/sqrt(H)).
+
+    Key order does not matter (softmax over a set; RoPE is already in k), so the result equals the
+    rows of a full-sequence attention whose keys are the same C + T positions.
+
+    Args:
+      q_btnh, k_btnh, v_btnh: [B, T, N, H] of the recomputed positions (RoPE applied to q, k).
+      valid_bt: bool[B, T] or None (all real); invalid query rows come out 0.
+      k_ctx_bcnh, v_ctx_bcnh: [B, C, N, H] cached keys/values; valid_ctx_bc: bool[B, C] or None.
+      impl: "xla" (a two-part softmax that never concatenates the C cached keys) or "cudnn" (keys
+        concatenated; with masks, a full-size [B, 1, T, C+T] boolean mask).
+
+    Returns:
+      [B, T, N, H] in the dtype of q.
+    """
+    if impl not in ("xla", "cudnn"):
+        raise ValueError(f"attention impl={impl!r} must be 'xla' or 'cudnn'")
+    if k_ctx_bcnh.shape[0] != q_btnh.shape[0] or k_ctx_bcnh.shape[2:] != k_btnh.shape[2:]:
+        raise ValueError(f"context keys {k_ctx_bcnh.shape} do not match queries {q_btnh.shape} "
+                         "(need [B, C, N, H] with the same B, N, H)")
+    b, t = q_btnh.shape[:2]
+    c = k_ctx_bcnh.shape[1]
+    scale = 1.0 / float(np.sqrt(q_btnh.shape[-1]))
+    q_valid = None if valid_bt is None else valid_bt.astype(bool)
+    c_valid = None if valid_ctx_bc is None else valid_ctx_bc.astype(bool)
+    if impl == "xla":
+        out = _two_part_attention(q_btnh, k_ctx_bcnh, v_ctx_bcnh, c_valid, k_btnh, v_btnh, q_valid, scale)
+    else:
+        keys = jnp.concatenate([k_ctx_bcnh.astype(k_btnh.dtype), k_btnh], axis=1)
+        values = jnp.concatenate([v_ctx_bcnh.astype(v_btnh.dtype), v_btnh], axis=1)
+        if q_valid is None and c_valid is None:
+            return jax.nn.dot_product_attention(q_btnh, keys, values, scale=scale, implementation="cudnn")
+        key_valid = jnp.concatenate([jnp.ones((b, c), bool) if c_valid is None else c_valid,
+                                     jnp.ones((b, t), bool) if q_valid is None else q_valid], axis=1)
+        # jax-ml/jax#28974: cuDNN wants a full-size mask
+        mask = jnp.broadcast_to(key_valid[:, None, None, :], (b, 1, t, c + t))
+        out = jax.nn.dot_product_attention(q_btnh, keys, values, scale=scale, mask=mask, implementation="cudnn")
+    if q_valid is None:
+        return out
+    return jnp.where(q_valid[:, :, None, None], out, jnp.zeros((), out.dtype))
+
+
+def _two_part_attention(q, k_a, v_a, valid_a, k_b, v_b, valid_b, scale):
+    """softmax over the union of two key sets without concatenating them (the cached part is large
+    and read once): shared max, summed numerators and denominators; fp32 logits and softmax."""
+    def logits(k, valid):
+        x = jnp.einsum("btnh,bsnh->bnts", q, k.astype(q.dtype), preferred_element_type=jnp.float32) * scale
+        return x if valid is None else jnp.where(valid[:, None, None, :], x, -jnp.inf)
+
+    la, lb = logits(k_a, valid_a), logits(k_b, valid_b)
+    m = jnp.maximum(jnp.max(la, axis=-1, keepdims=True), jnp.max(lb, axis=-1, keepdims=True))
+    m = jnp.where(jnp.isfinite(m), m, 0.0)  # a row with no valid key: output 0, not NaN
+    pa, pb = jnp.exp(la - m), jnp.exp(lb - m)
+    den = jnp.sum(pa, axis=-1, keepdims=True) + jnp.sum(pb, axis=-1, keepdims=True)
+    den = jnp.where(den > 0, den, 1.0)
+    dt = v_b.dtype
+    out = (jnp.einsum("bnts,bsnh->btnh", (pa / den).astype(dt), v_a.astype(dt), preferred_element_type=jnp.float32)
+           + jnp.einsum("bnts,bsnh->btnh", (pb / den).astype(dt), v_b, preferred_element_type=jnp.float32))
+    return out.astype(q.dtype)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 
-from dynin_jax.model.attention import dot_product_attention
+from dynin_jax.model.attention import attention_with_context, dot_product_attention
 from dynin_jax.model.partitioning import constrain
 
 # Per-layer parameter names, in the order of the block (also the keys of the per-layer dict).
@@ -56,19 +56,24 @@ def _dense(x: jax.Array, w: jax.Array, name: str) -> jax.Array:
     return checkpoint_name(jnp.einsum("btd,df->btf", x, w.astype(x.dtype)), name)
 
 
-def layer_forward(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax.Array, sin_blh: jax.Array,
-                  valid_bl: jax.Array | None, *, n_heads: int, head_dim: int, eps: float,
-                  attention_impl: str) -> jax.Array:
-    """One block. x: [B, L, D] in the compute dtype; `layer` maps LAYER_PARAMS to one layer's arrays
-    (norm scales [D], kernels [in, out]; any dtype, cast to x's dtype at use)."""
+def attention_inputs(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax.Array, sin_blh: jax.Array,
+                     *, n_heads: int, head_dim: int, eps: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Pre-norm and q/k/v projections of one block: (q, k, v), each [B, T, N, H] in x's dtype, with RoPE
+    applied to q and k (so k is exactly what a K/V cache stores)."""
     b, l, _ = x_btd.shape
     h = rms_norm(x_btd, layer["attn_norm"], eps)
     q = _dense(h, layer["q_proj"], "query_proj").reshape(b, l, n_heads, head_dim)
     k = _dense(h, layer["k_proj"], "key_proj").reshape(b, l, n_heads, head_dim)
     v = _dense(h, layer["v_proj"], "value_proj").reshape(b, l, n_heads, head_dim)
-    q, k = apply_rope(q, cos_blh, sin_blh), apply_rope(k, cos_blh, sin_blh)
-    ctx = checkpoint_name(dot_product_attention(q, k, v, valid_bl, attention_impl), "context")
-    x_btd = x_btd + _dense(ctx.reshape(b, l, n_heads * head_dim), layer["attn_out"], "out_proj")
+    return apply_rope(q, cos_blh, sin_blh), apply_rope(k, cos_blh, sin_blh), v
+
+
+def attention_output_and_mlp(x_btd: jax.Array, ctx_btnh: jax.Array, layer: dict[str, jax.Array], *,
+                             eps: float) -> jax.Array:
+    """The rest of one block after attention: residual output projection, then the SwiGLU MLP."""
+    b, l, n, hd = ctx_btnh.shape
+    ctx_btnh = checkpoint_name(ctx_btnh, "context")
+    x_btd = x_btd + _dense(ctx_btnh.reshape(b, l, n * hd), layer["attn_out"], "out_proj")
     x_btd = constrain(x_btd, ("batch", "length", "embed"))
 
     h = rms_norm(x_btd, layer["ff_norm"], eps)
@@ -76,3 +81,32 @@ def layer_forward(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax.Ar
     act_btf = constrain(act_btf, ("batch", "length", "mlp"))
     x_btd = x_btd + _dense(act_btf, layer["ff_out"], "mlpwo")
     return constrain(x_btd, ("batch", "length", "embed"))
+
+
+def layer_forward(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax.Array, sin_blh: jax.Array,
+                  valid_bl: jax.Array | None, *, n_heads: int, head_dim: int, eps: float,
+                  attention_impl: str) -> jax.Array:
+    """One block. x: [B, L, D] in the compute dtype; `layer` maps LAYER_PARAMS to one layer's arrays
+    (norm scales [D], kernels [in, out]; any dtype, cast to x's dtype at use)."""
+    q, k, v = attention_inputs(x_btd, layer, cos_blh, sin_blh, n_heads=n_heads, head_dim=head_dim, eps=eps)
+    ctx = dot_product_attention(q, k, v, valid_bl, attention_impl)
+    return attention_output_and_mlp(x_btd, ctx, layer, eps=eps)
+
+
+def layer_forward_kv(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax.Array, sin_blh: jax.Array,
+                     valid_bl: jax.Array | None, *, n_heads: int, head_dim: int, eps: float,
+                     attention_impl: str, context_kv: tuple | None = None
+                     ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One block that also returns its own K/V (k after RoPE): (x_out [B, T, D], k, v [B, T, N, H]).
+
+    context_kv: None (attend to the T positions themselves, i.e. `layer_forward`), or
+      (k_ctx [B, C, N, H], v_ctx [B, C, N, H], valid_ctx bool[B, C] | None): cached keys/values of C
+      other positions; the T queries attend to those C keys plus their own T keys (bidirectional).
+    """
+    q, k, v = attention_inputs(x_btd, layer, cos_blh, sin_blh, n_heads=n_heads, head_dim=head_dim, eps=eps)
+    if context_kv is None:
+        ctx = dot_product_attention(q, k, v, valid_bl, attention_impl)
+    else:
+        k_ctx, v_ctx, valid_ctx = context_kv
+        ctx = attention_with_context(q, k, v, valid_bl, k_ctx, v_ctx, valid_ctx, attention_impl)
+    return attention_output_and_mlp(x_btd, ctx, layer, eps=eps), k, v

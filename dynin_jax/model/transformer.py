@@ -24,7 +24,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from dynin_jax.model.config import ModelConfig
-from dynin_jax.model.layers import LAYER_PARAMS, layer_forward, rms_norm, rope_cos_sin
+from dynin_jax.model.kv_cache import KVCache
+from dynin_jax.model.layers import LAYER_PARAMS, layer_forward, layer_forward_kv, rms_norm, rope_cos_sin
 from dynin_jax.model.partitioning import constrain
 from dynin_jax.model.remat import REMAT_POLICIES
 
@@ -186,6 +187,84 @@ def final_hidden(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array,
     """hidden[B, L, D] after ln_f (the input of the head), in the compute dtype."""
     return apply(graphdef, params, tokens, attn_mask, positions=positions, return_logits=False,
                  return_hidden=True)
+
+
+def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, valid,
+                   context: KVCache | None, attention_impl: str):
+    """Like `_run_layers` (no remat: inference) but each layer also yields its K/V -> (x, k, v [L, ...])."""
+    layer_fn = functools.partial(layer_forward_kv, n_heads=cfg.n_heads, head_dim=cfg.head_dim,
+                                 eps=cfg.rms_eps, attention_impl=attention_impl)
+
+    def body(x_, xs):
+        layer, k_ctx, v_ctx = xs
+        ctx = None if k_ctx is None else (k_ctx, v_ctx, None if context is None else context.valid)
+        x_, k, v = layer_fn(x_, layer, cos, sin, valid, context_kv=ctx)
+        return x_, (k, v)
+
+    ctx_k = None if context is None else context.k
+    ctx_v = None if context is None else context.v
+    if cfg.scan_layers:
+        x, (k, v) = jax.lax.scan(body, x, (layers, ctx_k, ctx_v))
+        return x, k, v
+    ks, vs = [], []
+    for i in range(cfg.n_layers):
+        at = lambda a: None if a is None else a[i]  # noqa: E731
+        x, (k, v) = body(x, (jax.tree.map(lambda a: a[i], layers), at(ctx_k), at(ctx_v)))
+        ks.append(k)
+        vs.append(v)
+    return x, jnp.stack(ks), jnp.stack(vs)
+
+
+def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache | None,
+                attention_impl: str | None = None):
+    model = nnx.merge(graphdef, params)
+    cfg = model.cfg
+    tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
+    if context is not None:
+        want = (cfg.n_layers, tokens.shape[0])
+        tail = (cfg.n_heads, cfg.head_dim)
+        if context.k.shape[:2] != want or context.k.shape[3:] != tail or context.v.shape != context.k.shape:
+            raise ValueError(f"KV cache k {context.k.shape} / v {context.v.shape} must be [L={want[0]}, "
+                             f"B={want[1]}, C, N={tail[0]}, H={tail[1]}]")
+    x = jnp.take(model.wte.embedding.get_value(), tokens, axis=0).astype(cfg.compute_dtype)
+    x = constrain(x, ("batch", "length", "embed"))
+    cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta)
+    impl = attention_impl or cfg.attention_impl
+    if impl not in ("xla", "cudnn"):
+        raise ValueError(f"attention_impl={impl!r} must be 'xla' or 'cudnn'")
+    x, k, v = _run_layers_kv(cfg, x, model.blocks.arrays(), cos, sin, attn_mask, context, impl)
+    hidden = rms_norm(x, model.ln_f.scale.get_value(), cfg.rms_eps)
+    return hidden, KVCache(k, v, attn_mask)
+
+
+def forward_with_kv(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array,
+                    attn_mask: jax.Array | None = None, *, positions: jax.Array | None = None
+                    ) -> tuple[jax.Array, KVCache]:
+    """Full forward that also returns every layer's K/V.
+
+    tokens: int32[B, S]; attn_mask: bool[B, S] or None. Returns (hidden [B, S, D] after ln_f, equal to
+    `final_hidden`; KVCache with k, v [L, B, S, N, H] (k after RoPE) and valid = attn_mask).
+    """
+    return _forward_kv(graphdef, params, tokens, attn_mask, positions, None)
+
+
+def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array, context: KVCache,
+                         attn_mask: jax.Array | None = None, *, positions: jax.Array,
+                         attention_impl: str | None = None) -> tuple[jax.Array, KVCache]:
+    """Forward of T positions that attend to cached K/V of C other positions plus their own.
+
+    tokens: int32[B, T]; positions: int[B, T] or int[T] (their RoPE positions in the full sequence,
+    required); context: KVCache [L, B, C, N, H]; attn_mask: bool[B, T] or None.
+    attention_impl: overrides ModelConfig.attention_impl for this call ("xla" attends without
+    concatenating the cached keys; on GPU it beat cuDNN for 35 queries x 2k keys, jax_stack.md §12).
+    Returns (hidden [B, T, D] after ln_f; KVCache of the T positions). With `context` taken from
+    `forward_with_kv` of the same full sequence, hidden equals that forward's rows at `positions`.
+    """
+    tokens = jnp.asarray(tokens)
+    positions = jnp.asarray(positions)
+    if positions.ndim == 1 and tokens.ndim == 2:
+        positions = jnp.broadcast_to(positions, tokens.shape)
+    return _forward_kv(graphdef, params, tokens, attn_mask, positions, context, attention_impl)
 
 
 def _get(params: Any, *path: str) -> jax.Array:

@@ -1,0 +1,388 @@
+"""Reverse masked-diffusion decoding of the target spans of a layout (paper §3.4-3.5, SPEC §7).
+
+One jitted program per (layout, settings): the target spans start as [MASK]; every step is one
+backbone evaluation that predicts all target positions, restricted per span to its vocabulary
+(actions: the first B_A bins; vision: the vision block; text: the text block without [MASK]), and
+commits tokens by the span's schedule:
+
+    action  'base'      `tokens_per_step` most confident per step (LLaDA; 1 of 35 per step in the paper)
+            'threshold' conf >= tau inside the current block, at least the best (Fast-dLLM / dInfer);
+                        block_len 1, 7 or 35 over the time-major chunk, left to right
+    vision  'cosine'    MaskGIT cosine schedule over `steps` steps
+    text    'threshold' (or 'base') like actions
+
+The loop is a `lax.while_loop` that runs until no target is masked (step cap: the worst case of the
+schedules), with no host round trip per step.
+
+Context reuse (`cache='prefix'`): the first step is a full forward that also returns the K/V of
+every position; the K/V of the context positions (everything outside the targets and the optional
+`refresh_window`) are kept, and each later step recomputes only the targets (plus window) attending
+to them. The model is bidirectional, so this is approximate: the cached context rows were computed
+with the targets fully masked. `refresh_blocks=True` recomputes the cache with a full forward at
+each new action block; `cache='none'` is exact (a full forward every step).
+
+Typical use:
+    decode = make_decoder(model_backbone(graphdef), layout, space, DecodeSettings.preset("bl7"),
+                          num_bins=32)
+    result = decode(params, tokens, jax.random.key(0))      # tokens: int32[B, L] with [MASK] targets
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dynin_jax import model as model_lib
+from dynin_jax.inference import schedules
+from dynin_jax.inference.layouts import DecodeLayout
+from dynin_jax.objectives.layouts import Span
+from dynin_jax.tokens import Modality, TokenSpace
+
+SCHEDULE_KINDS = ("base", "threshold", "cosine")
+CACHE_MODES = ("none", "prefix")
+
+
+def _closest(name, options) -> str:
+    close = difflib.get_close_matches(str(name), list(options), n=1)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+@dataclasses.dataclass(frozen=True)
+class SpanSchedule:
+    """How one kind of target span is committed.
+
+    kind: 'base' | 'threshold' | 'cosine'. tokens_per_step: base. tau: threshold (in (0, 1]).
+    block_len: base / threshold block length (0 = the whole span). steps: cosine.
+    temperature: 0 = argmax, else Gumbel-max sampling from softmax(logits / temperature); the
+    confidence is always the untempered probability of the chosen token (LLaDA). For cosine spans
+    with temperature > 0 the confidence also gets Gumbel noise scaled by temperature * (1 - k/S)
+    (MaskGIT `mask_by_random_topk`).
+    """
+
+    kind: str = "threshold"
+    tokens_per_step: int = 1
+    tau: float = 0.9
+    block_len: int = 0
+    steps: int = 8
+    temperature: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in SCHEDULE_KINDS:
+            raise ValueError(f"SpanSchedule.kind={self.kind!r} must be one of {SCHEDULE_KINDS}"
+                             f"{_closest(self.kind, SCHEDULE_KINDS)}")
+        if self.tokens_per_step < 1:
+            raise ValueError(f"SpanSchedule.tokens_per_step={self.tokens_per_step} must be >= 1")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"SpanSchedule.tau={self.tau} must be in (0, 1]")
+        if self.block_len < 0 or self.steps < 1:
+            raise ValueError(f"SpanSchedule.block_len={self.block_len} must be >= 0 and steps={self.steps} >= 1")
+        if self.temperature < 0:
+            raise ValueError(f"SpanSchedule.temperature={self.temperature} must be >= 0")
+
+
+ACTION_PRESETS = {
+    "base": SpanSchedule("base", tokens_per_step=1, block_len=0),
+    "bl1": SpanSchedule("threshold", tau=0.9, block_len=1),
+    "bl7": SpanSchedule("threshold", tau=0.9, block_len=7),
+    "bl35": SpanSchedule("threshold", tau=0.9, block_len=35),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeSettings:
+    """Schedules per span modality and the context-reuse mode.
+
+    cache: 'none' (exact: full forward every step) | 'prefix' (context K/V computed once per query).
+    refresh_window: context positions on each side of each target span recomputed every step.
+    refresh_blocks: with cache='prefix', rebuild the cache by a full forward at each new action block.
+    """
+
+    action: SpanSchedule = ACTION_PRESETS["bl7"]
+    vision: SpanSchedule = SpanSchedule("cosine", steps=8)
+    text: SpanSchedule = SpanSchedule("threshold", tau=0.9, block_len=0)
+    cache: str = "prefix"
+    refresh_window: int = 0
+    refresh_blocks: bool = False
+
+    def __post_init__(self):
+        if self.cache not in CACHE_MODES:
+            raise ValueError(f"DecodeSettings.cache={self.cache!r} must be one of {CACHE_MODES}"
+                             f"{_closest(self.cache, CACHE_MODES)}")
+        if self.refresh_window < 0:
+            raise ValueError(f"DecodeSettings.refresh_window={self.refresh_window} must be >= 0")
+        if self.vision.kind != "cosine":
+            raise ValueError(f"DecodeSettings.vision.kind={self.vision.kind!r}: vision spans use 'cosine'")
+        if self.action.kind == "cosine":
+            raise ValueError("DecodeSettings.action.kind='cosine': action spans use 'base' or 'threshold'")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "DecodeSettings":
+        """'base' (1 token per step), 'bl1', 'bl7', 'bl35' (threshold 0.9 with that block length)."""
+        if name not in ACTION_PRESETS:
+            raise ValueError(f"unknown decode preset {name!r}; expected one of {sorted(ACTION_PRESETS)}"
+                             f"{_closest(name, ACTION_PRESETS)}")
+        return cls(action=ACTION_PRESETS[name], **overrides)
+
+    def replace(self, **kw) -> "DecodeSettings":
+        return dataclasses.replace(self, **kw)
+
+    def schedule_for(self, span: Span) -> SpanSchedule:
+        if span.modality == Modality.ACTION:
+            return self.action
+        if span.modality == Modality.VISION:
+            return self.vision
+        if span.modality == Modality.TEXT:
+            return self.text
+        raise ValueError(f"no decode schedule for span {span.name!r} of modality {span.modality}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Backbone:
+    """What decoding needs from the model (the real one: `model_backbone`; tests pass fakes).
+
+    forward(params, tokens int32[B, L]) -> hidden [B, L, D]
+    head(params, hidden [B, T, D], start, stop) -> logits f32[B, T, stop - start]
+    forward_kv(params, tokens) -> (hidden [B, L, D], KVCache over L)          (cache='prefix' only)
+    forward_context(params, tokens [B, A], positions int32[A], cache) -> hidden [B, A, D]
+    """
+
+    forward: Callable[..., jax.Array]
+    head: Callable[..., jax.Array]
+    forward_kv: Callable[..., Any] | None = None
+    forward_context: Callable[..., jax.Array] | None = None
+
+
+def model_backbone(graphdef, *, context_attention_impl: str | None = None) -> Backbone:
+    """The transformer of `dynin_jax.model` as a Backbone. context_attention_impl: attention kernel of
+    the cached steps (None = the ModelConfig's)."""
+    return Backbone(
+        forward=lambda p, t: model_lib.final_hidden(graphdef, p, t),
+        head=model_lib.project_logits,
+        forward_kv=lambda p, t: model_lib.forward_with_kv(graphdef, p, t),
+        forward_context=lambda p, t, pos, c: model_lib.forward_with_context(
+            graphdef, p, t, c, positions=pos, attention_impl=context_attention_impl)[0])
+
+
+class SpanOutput(NamedTuple):
+    """tokens int32[B, T] (global ids); confidence f32[B, T] (probability of the committed token when
+    it was committed); commit_step int32[B, T] (0-based evaluation index); probs f32[B, T, V]: the
+    restricted distribution at the commit step (action spans: the frozen base-Policy distributions
+    of eq. base_policy_distribution), None for other spans."""
+
+    tokens: jax.Array
+    confidence: jax.Array
+    commit_step: jax.Array
+    probs: jax.Array | None
+
+
+class DecodeResult(NamedTuple):
+    """tokens int32[B, L] (decoded sequence); spans {target name: SpanOutput}; evals int32[B]
+    (backbone evaluations until the row's targets were all committed); loop_evals int32[] (what
+    the batched program ran: the max over rows)."""
+
+    tokens: jax.Array
+    spans: dict
+    evals: jax.Array
+    loop_evals: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class _SpanPlan:
+    span: Span
+    offset: int            # start inside the concatenated target vector
+    vocab: tuple[int, int]
+    schedule: SpanSchedule
+    keep_probs: bool
+    exclude_mask: bool      # text spans: the text block holds [MASK] itself
+    cosine_table: np.ndarray | None
+
+
+def span_vocab(span: Span, space: TokenSpace, num_bins: int) -> tuple[int, int]:
+    """[start, stop) of the head slice for a target span (actions: the B_A active bins)."""
+    if span.modality == Modality.ACTION:
+        return space.action_range(num_bins)
+    return space.range(span.modality)
+
+
+def _plans(layout: DecodeLayout, space: TokenSpace, settings: DecodeSettings, num_bins: int):
+    plans, offset = [], 0
+    for s in layout.targets:
+        sch = settings.schedule_for(s)
+        table = schedules.cosine_remaining(s.length, sch.steps) if sch.kind == "cosine" else None
+        plans.append(_SpanPlan(s, offset, span_vocab(s, space, num_bins), sch, s.modality == Modality.ACTION,
+                               s.modality == Modality.TEXT, table))
+        offset += s.length
+    return plans
+
+
+def max_steps(layout: DecodeLayout, settings: DecodeSettings) -> int:
+    """Step cap of the decode loop: the slowest span's worst case."""
+    caps = []
+    for s in layout.targets:
+        sch = settings.schedule_for(s)
+        caps.append(schedules.worst_case_steps(sch.kind, s.length, block_len=sch.block_len,
+                                               tokens_per_step=sch.tokens_per_step, steps=sch.steps))
+    return max(caps)
+
+
+def _sample(logits, key, temperature: float):
+    """-> (ids relative to the slice int32[B, T], conf f32[B, T], probs f32[B, T, V])."""
+    probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
+    if temperature > 0:
+        g = jax.random.gumbel(key, logits.shape, jnp.float32)
+        ids = jnp.argmax(logits.astype(jnp.float32) / temperature + g, axis=-1)
+    else:
+        ids = jnp.argmax(logits, axis=-1)
+    conf = jnp.take_along_axis(probs, ids[..., None], axis=-1)[..., 0]
+    return ids.astype(jnp.int32), conf, probs
+
+
+def _commit(plan: _SpanPlan, conf, masked, step, key):
+    sch = plan.schedule
+    if sch.kind == "threshold":
+        return schedules.threshold_commit(conf, masked, tau=sch.tau, block_len=sch.block_len)
+    if sch.kind == "base":
+        return schedules.count_commit(conf, masked, sch.tokens_per_step, block_len=sch.block_len)
+    if sch.temperature > 0:
+        ratio = jnp.minimum(step + 1, sch.steps) / sch.steps
+        conf = conf + sch.temperature * (1.0 - ratio) * jax.random.gumbel(key, conf.shape, jnp.float32)
+    return schedules.cosine_commit(conf, masked, step, plan.cosine_table)
+
+
+def _action_block_of(plans, masked_all):
+    """int32[B]: current action block per row (for refresh_blocks), -1 without an action span."""
+    for p in plans:
+        if p.span.modality == Modality.ACTION:
+            m = masked_all[:, p.offset:p.offset + p.span.length]
+            blocks = jnp.asarray(schedules.block_ids(p.span.length, p.schedule.block_len))
+            return jnp.min(jnp.where(m, blocks, blocks.shape[0]), axis=-1)
+    return jnp.full((masked_all.shape[0],), -1, jnp.int32)
+
+
+def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, settings: DecodeSettings, *,
+                 num_bins: int) -> "Decoder":
+    """The jitted decode program of one layout: (params, tokens int32[B, L], key) -> DecodeResult.
+
+    tokens hold the visible context and [MASK] (or already fixed ids) in the target spans; positions
+    of a target span that are not [MASK] are kept as they are.
+    """
+    plans = _plans(layout, space, settings, num_bins)
+    tgt_idx = layout.target_positions()
+    n_tgt = int(tgt_idx.size)
+    cap = max_steps(layout, settings)
+    use_cache = settings.cache == "prefix"
+    if use_cache and (backbone.forward_kv is None or backbone.forward_context is None):
+        raise ValueError("DecodeSettings.cache='prefix' needs a Backbone with forward_kv and forward_context")
+    act_idx = layout.active_positions(settings.refresh_window)
+    ctx_idx = layout.context_positions(settings.refresh_window)
+    tgt_in_act = np.searchsorted(act_idx, tgt_idx).astype(np.int32)
+    if use_cache and ctx_idx.size == 0:
+        raise ValueError(f"layout {layout.name}: refresh_window={settings.refresh_window} leaves no context to cache")
+
+    def full_hidden(params, tokens):
+        return backbone.forward(params, tokens)[:, tgt_idx]
+
+    def full_hidden_and_cache(params, tokens):
+        hidden, kv = backbone.forward_kv(params, tokens)
+        return hidden[:, tgt_idx], model_lib.take_positions(kv, ctx_idx)
+
+    def cached_hidden(params, tokens, cache):
+        hidden = backbone.forward_context(params, tokens[:, act_idx], act_idx, cache)
+        return hidden[:, tgt_in_act]
+
+    def commit_step(params, state, hidden_t):
+        """Logits -> sample -> commit for every span; returns the new state (without the cache)."""
+        step, tokens, masked, conf_out, step_out, probs_out, evals, key = state
+        key, *span_keys = jax.random.split(key, 1 + 2 * len(plans))
+        any_before = jnp.any(masked, axis=-1)
+        new_tok_t = tokens[:, tgt_idx]
+        new_masked, new_conf, new_step, new_probs = [], [], [], []
+        for i, p in enumerate(plans):
+            sl = slice(p.offset, p.offset + p.span.length)
+            lo, hi = p.vocab
+            logits = backbone.head(params, hidden_t[:, sl], lo, hi)
+            if p.exclude_mask and lo <= space.mask_id < hi:
+                logits = logits.at[..., space.mask_id - lo].set(-jnp.inf)
+            ids, conf, probs = _sample(logits, span_keys[2 * i], p.schedule.temperature)
+            m = masked[:, sl]
+            commit = _commit(p, conf, m, step, span_keys[2 * i + 1]) & m
+            new_tok_t = new_tok_t.at[:, sl].set(jnp.where(commit, ids + lo, new_tok_t[:, sl]))
+            new_masked.append(m & ~commit)
+            new_conf.append(jnp.where(commit, conf, conf_out[:, sl]))
+            new_step.append(jnp.where(commit, step, step_out[:, sl]))
+            if p.keep_probs:
+                new_probs.append(jnp.where(commit[..., None], probs, probs_out[i]))
+            else:
+                new_probs.append(probs_out[i])
+        masked = jnp.concatenate(new_masked, axis=1)
+        evals = jnp.where(any_before, step + 1, evals)
+        tokens = tokens.at[:, tgt_idx].set(new_tok_t)
+        return (step + 1, tokens, masked, jnp.concatenate(new_conf, axis=1),
+                jnp.concatenate(new_step, axis=1), tuple(new_probs), evals, key)
+
+    def decode(params, tokens, key):
+        tokens = tokens.astype(jnp.int32)
+        b = tokens.shape[0]
+        masked = tokens[:, tgt_idx] == space.mask_id
+        probs0 = tuple(jnp.zeros((b, p.span.length, p.vocab[1] - p.vocab[0]) if p.keep_probs else (0,),
+                                 jnp.float32) for p in plans)
+        state = (jnp.int32(0), tokens, masked, jnp.zeros((b, n_tgt), jnp.float32),
+                 jnp.full((b, n_tgt), -1, jnp.int32), probs0, jnp.zeros((b,), jnp.int32), key)
+        # Step 0 is always a full forward (it also fills the cache); later steps may reuse the cache.
+        if use_cache:
+            hidden_t, cache = full_hidden_and_cache(params, tokens)
+        else:
+            hidden_t, cache = full_hidden(params, tokens), None
+        state = commit_step(params, state, hidden_t)
+
+        def cond(carry):
+            st = carry[0]
+            return (st[0] < cap) & jnp.any(st[2])
+
+        def body(carry):
+            # without refresh the cache is a loop invariant closed over, not carried
+            st, refresh_state = carry
+            if not use_cache:
+                return commit_step(params, st, full_hidden(params, st[1])), refresh_state
+            if not settings.refresh_blocks:
+                return commit_step(params, st, cached_hidden(params, st[1], cache)), refresh_state
+            cur, cache_block = refresh_state
+            block = _action_block_of(plans, st[2])
+            hidden_t, cur = jax.lax.cond(
+                jnp.any(block != cache_block), lambda c: full_hidden_and_cache(params, st[1]),
+                lambda c: (cached_hidden(params, st[1], c), c), cur)
+            return commit_step(params, st, hidden_t), (cur, block)
+
+        refresh_state = (cache, _action_block_of(plans, masked)) if use_cache and settings.refresh_blocks else ()
+        state, _ = jax.lax.while_loop(cond, body, (state, refresh_state))
+        step, tokens, masked, conf_out, step_out, probs_out, evals, _ = state
+        spans = {}
+        for i, p in enumerate(plans):
+            sl = slice(p.offset, p.offset + p.span.length)
+            spans[p.span.name] = SpanOutput(tokens[:, p.span.slice], conf_out[:, sl], step_out[:, sl],
+                                            probs_out[i] if p.keep_probs else None)
+        return DecodeResult(tokens, spans, evals, step)
+
+    return Decoder(jax.jit(decode), layout, settings, cap)
+
+
+@dataclasses.dataclass(frozen=True)
+class Decoder:
+    """A compiled decode program: `decoder(params, tokens, key) -> DecodeResult`."""
+
+    fn: Callable[[Any, jax.Array, jax.Array], DecodeResult]
+    layout: DecodeLayout
+    settings: DecodeSettings
+    max_steps: int
+
+    def __call__(self, params, tokens, key) -> DecodeResult:
+        tokens = jnp.asarray(tokens)
+        if tokens.ndim != 2 or tokens.shape[1] != self.layout.length:
+            raise ValueError(f"decode[{self.layout.name}]: tokens must be int32[B, {self.layout.length}], "
+                             f"got shape {tuple(tokens.shape)}")
+        return self.fn(params, tokens, key)
