@@ -104,11 +104,30 @@ class Transformer(nnx.Module):
         """hidden[B, L, D] after ln_f (compute dtype)."""
         cfg = self.cfg
         tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
+        length = tokens.shape[1]
+        tokens, attn_mask, positions = _pad_for_cudnn(cfg, tokens, attn_mask, positions)
         x = jnp.take(self.wte.embedding.get_value(), tokens, axis=0).astype(cfg.compute_dtype)
         x = constrain(x, ("batch", "length", "embed"))
         cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta)
         x = _run_layers(cfg, x, self.blocks.arrays(), cos, sin, attn_mask)
-        return rms_norm(x, self.ln_f.scale.get_value(), cfg.rms_eps)
+        return rms_norm(x[:, :length], self.ln_f.scale.get_value(), cfg.rms_eps)
+
+
+CUDNN_SEQ_MULTIPLE = 64  # cuDNN flash attention's backward needs Q/KV lengths divisible by 64
+
+
+def _pad_for_cudnn(cfg: ModelConfig, tokens, attn_mask, positions):
+    """Right-pad to a multiple of 64 for cuDNN (pads are excluded through the sequence lengths, so
+    valid rows are unchanged); other kernels get the inputs back as they are."""
+    length = tokens.shape[1]
+    pad = -length % CUDNN_SEQ_MULTIPLE if cfg.attention_impl == "cudnn" else 0
+    if not pad:
+        return tokens, attn_mask, positions
+    if attn_mask is None:
+        attn_mask = jnp.ones(tokens.shape, bool)
+    widths = ((0, 0), (0, pad))
+    return (jnp.pad(tokens, widths), jnp.pad(attn_mask, widths, constant_values=False),
+            jnp.pad(positions, widths, mode="edge"))
 
 
 def _check_inputs(cfg: ModelConfig, tokens, attn_mask, positions):

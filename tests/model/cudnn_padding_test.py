@@ -1,0 +1,25 @@
+"""Right-padding to cuDNN's length multiple leaves valid positions unchanged (checked on the XLA path)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dynin_jax.model import ModelConfig, apply, init
+from dynin_jax.model.transformer import CUDNN_SEQ_MULTIPLE, _pad_for_cudnn
+
+
+def test_pad_shapes_mask_and_invariance():
+    cfg = ModelConfig.tiny(300)
+    cudnn_cfg = cfg.replace(attention_impl="cudnn", dtype="bfloat16")
+    tokens = jax.random.randint(jax.random.key(0), (2, 35), 0, 300)
+    pos = jnp.broadcast_to(jnp.arange(35), (2, 35))
+    t, m, p = _pad_for_cudnn(cudnn_cfg, tokens, None, pos)
+    assert t.shape == (2, CUDNN_SEQ_MULTIPLE) and m.shape == t.shape and p.shape == t.shape
+    assert bool(m[:, :35].all()) and not bool(m[:, 35:].any())
+    np.testing.assert_array_equal(np.asarray(p[:, 35:]), 34)
+    same = _pad_for_cudnn(cfg, tokens, None, pos)
+    assert same[0] is tokens and same[1] is None
+    gd, params = init(cfg, jax.random.key(1))
+    ref = apply(gd, params, tokens)
+    padded = apply(gd, params, t, m, positions=p)[:, :35]
+    np.testing.assert_allclose(np.asarray(padded), np.asarray(ref), rtol=1e-5, atol=1e-5)
