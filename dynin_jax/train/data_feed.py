@@ -3,23 +3,38 @@
 `BatchFeed.batch(objective, micro_step, request)` is a pure function of the seed and its arguments,
 so the data state of a run is just the micro-step counter (exact resume). Each process draws only
 its own slice of the global batch.
+
+data.source = "synthetic": generated reach episodes held in memory (`BatchFeed`).
+data.source = "mcap": converted MCAP shards under data.path through the Grain pipeline
+(`ShardBatchFeed`, dynin_jax/data/pipeline.py): per-objective balanced-rotation streams of this
+process's data ranks; request k = micro_step * requests_per_step + request is batch
+`index_o(k)` of its objective's stream, so the same pure-function contract holds. Optional
+`data.path/pipeline.json` sets loader options (PIPELINE_DEFAULTS); with data.num_episodes > 0 and no
+shards at data.path, a synthetic multi-source RLDS set is generated and converted there first.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
+import os
+from typing import TYPE_CHECKING
 
 import jax
 import numpy as np
 
 from dynin_jax.data.samples import ExampleSampler, compute_action_stats, tokenize_episode
 from dynin_jax.data.synthetic import generate_dataset
-from dynin_jax.objectives import LayoutSpec, Objective, collate, serialize
+from dynin_jax.objectives import LayoutSpec, Objective, ObjectiveSchedule, collate, serialize
 from dynin_jax.tokenizers.action import ActionStats
 from dynin_jax.tokenizers.text import load_text_tokenizer
 from dynin_jax.tokenizers.vision import ColorGridTokenizer
 from dynin_jax.tokens import TokenSpace
 from dynin_jax.train.config import TrainConfig
+
+if TYPE_CHECKING:  # the shard pipeline (mcap, grain) is imported only when data.source='mcap'
+    from dynin_jax.data.pipeline import ShardPipeline
 
 
 @dataclasses.dataclass
@@ -52,14 +67,12 @@ class BatchFeed:
 def build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchFeed:
     space = cfg.token_space()
     d = cfg.data
-    if d.source == "mcap":
-        raise NotImplementedError(
-            f"data.source='mcap' (path {d.path!r}): the OXE/MCAP shard pipeline is not built yet "
-            "(data issue); use data.source='synthetic' (e.g. configs/stage1_oxe.py:tiny)")
     if d.vision_tokenizer != "color_grid":
         raise NotImplementedError(
             f"data.vision_tokenizer={d.vision_tokenizer!r} is not available yet (vision tokenizer "
             "issue); use 'color_grid'")
+    if d.source == "mcap":
+        return build_shard_feed(cfg, layouts)
     episodes = generate_dataset(d.seed, d.num_episodes, image_size=d.image_size,
                                 num_steps=d.episode_steps)
     vision = ColorGridTokenizer(space, patch=d.patch)
@@ -72,3 +85,118 @@ def build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchF
     sampler = ExampleSampler(tokenized, compute_action_stats(episodes), space, cfg.tokens.num_bins,
                              d.action_horizon, cfg.layout.tu_frames)
     return BatchFeed(sampler, layouts, space, d.batch_size, d.seed)
+
+
+# ---- MCAP shards through the Grain pipeline -------------------------------------------------------
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# Loader options without a DataSection field yet (data.path/pipeline.json overrides them).
+PIPELINE_DEFAULTS = {
+    "mixture": os.path.join(REPO_ROOT, "data", "stage1_mixture.json"),  # file or {source: weight}
+    "cameras": ["primary"],       # views concatenated into the image span
+    "ranks_per_process": None,    # data ranks per process (None: local device count)
+    "num_groups": 8, "num_records": None, "block": 1, "window": 4096,
+    "threads": 0, "workers": 0, "prefetch": 2, "augment": False,
+}
+
+
+def pipeline_options(path: str) -> dict:
+    opts = dict(PIPELINE_DEFAULTS)
+    f = os.path.join(path, "pipeline.json")
+    if os.path.exists(f):
+        with open(f) as fh:
+            user = json.load(fh)
+        unknown = sorted(set(user) - set(opts))
+        if unknown:
+            raise ValueError(f"{f}: unknown keys {unknown}; expected {sorted(opts)}")
+        opts.update(user)
+    return opts
+
+
+class _RequestMap:
+    """Request k of the global stream -> (objective name, batch index of that objective)."""
+
+    def __init__(self, schedule: ObjectiveSchedule):
+        self.schedule = schedule
+
+    def __call__(self, k: int) -> tuple[str, int]:
+        n, r = divmod(int(k), self.schedule.requests_per_step)
+        reqs = self.schedule.at(n)
+        obj = reqs[r]
+        return obj.value, self.schedule.counts(n)[obj] + sum(1 for o in reqs[:r] if o == obj)
+
+
+def _serialize_batch(layouts, space, num_bins, objective: str, examples: list) -> dict:
+    obj = Objective.parse(objective)
+    layout = layouts[obj]
+    items = [serialize(obj, ex, layout, space, num_bins=num_bins) for ex in examples]
+    return collate(items, action_len=layout.span("action").length if layout.has_span("action") else None)
+
+
+@dataclasses.dataclass
+class ShardBatchFeed:
+    """BatchFeed over MCAP shards: same `batch(objective, micro_step, request)` contract."""
+
+    pipeline: ShardPipeline
+    schedule: ObjectiveSchedule
+    stats: dict[str, ActionStats]
+
+    def batch(self, objective: Objective, micro_step: int, request: int) -> dict[str, np.ndarray]:
+        expected = self.schedule.at(micro_step)[request]
+        if Objective.parse(objective) != expected:
+            raise ValueError(f"micro-step {micro_step} request {request} is {expected}, not {objective}")
+        return self.pipeline.next_batch(micro_step * self.schedule.requests_per_step + request)
+
+    def data_state(self, micro_step: int) -> dict:
+        """Small JSON-able rotation position per objective and local rank (for checkpoint meta)."""
+        k = micro_step * self.schedule.requests_per_step
+        out = {"next_request": k}
+        for obj in self.schedule.objectives:
+            idx = self.schedule.counts(micro_step)[obj]
+            out[obj.value] = {"batch_index": idx, **self.pipeline.data_state(obj.value, idx)}
+        return out
+
+    @property
+    def action_stats(self) -> dict[str, ActionStats]:
+        return self.stats
+
+
+def build_shard_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> ShardBatchFeed:
+    from dynin_jax.data.pipeline import build_pipeline
+    from dynin_jax.data.synthetic_oxe import ensure_synthetic_shards
+
+    space = cfg.token_space()
+    d = cfg.data
+    if not d.path:
+        raise ValueError("data.source='mcap' needs data.path (the shard root written by "
+                         "python -m dynin_jax.data.convert --out)")
+    if d.num_episodes > 0:  # tiny / smoke runs: generated RLDS -> MCAP through the real converter
+        ensure_synthetic_shards(d.path, num_episodes=d.num_episodes, image_size=d.image_size,
+                                num_steps=d.episode_steps, seed=d.seed)
+    if not os.path.isdir(d.path):
+        raise FileNotFoundError(f"data.path={d.path!r} does not exist (convert OXE with "
+                                "python -m dynin_jax.data.convert --out DIR)")
+    opts = pipeline_options(d.path)
+    vision = ColorGridTokenizer(space, patch=d.patch)
+    n_img = vision.num_tokens(d.image_size, d.image_size) * len(opts["cameras"])
+    if n_img != cfg.layout.image_tokens:
+        raise ValueError(f"layout.image_tokens={cfg.layout.image_tokens} but data.image_size={d.image_size} "
+                         f"with patch {d.patch} and cameras {opts['cameras']} gives {n_img} tokens per image")
+    text = load_text_tokenizer(d.text_tokenizer, space)
+    rpp = int(opts["ranks_per_process"] or jax.local_device_count())
+    n_proc = jax.process_count()
+    if d.batch_size % (n_proc * rpp):
+        raise ValueError(f"data.batch_size={d.batch_size} must be divisible by processes x ranks_per_process "
+                         f"= {n_proc} x {rpp}")
+    schedule = ObjectiveSchedule(cfg.objectives.exposure, cfg.objectives.requests_per_step)
+    p = jax.process_index()
+    pipe = build_pipeline(
+        d.path, opts["mixture"], encode_images=vision.encode, encode_text=text.encode, space=space,
+        num_bins=cfg.tokens.num_bins, horizon=d.action_horizon, tu_frames=cfg.layout.tu_frames,
+        image_size=d.image_size, ranks=range(p * rpp, (p + 1) * rpp), num_ranks=n_proc * rpp,
+        per_rank_batch=d.batch_size // (n_proc * rpp), seed=d.seed, request_fn=_RequestMap(schedule),
+        finalize=functools.partial(_serialize_batch, layouts, space, cfg.tokens.num_bins),
+        cameras=tuple(opts["cameras"]), max_instruction_tokens=cfg.layout.instruction_len - 2,
+        augment=bool(opts["augment"]), goal_for_po=cfg.layout.po_goal, num_groups=int(opts["num_groups"]),
+        num_records=opts["num_records"], block=int(opts["block"]), window=int(opts["window"]),
+        threads=int(opts["threads"]), workers=int(opts["workers"]), prefetch=int(opts["prefetch"]))
+    return ShardBatchFeed(pipe, schedule, dict(pipe.builder.stats))
