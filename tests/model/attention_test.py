@@ -44,7 +44,8 @@ def test_cudnn_right_padding_matches_xla():
     valid = jnp.asarray(valid)
     ref = dot_product_attention(q, k, v, valid, "xla").astype(jnp.float32)
     out = dot_product_attention(q, k, v, valid, "cudnn").astype(jnp.float32)
-    np.testing.assert_allclose(np.asarray(out)[np.asarray(valid)], np.asarray(ref)[np.asarray(valid)], atol=3e-2)
+    # bf16 outputs: one bf16 ulp at |x| ~ 4-8 is 0.03, so the bound is relative as well as absolute
+    np.testing.assert_allclose(np.asarray(out)[np.asarray(valid)], np.asarray(ref)[np.asarray(valid)], rtol=1e-2, atol=3e-2)
     assert (np.asarray(out)[~np.asarray(valid)] == 0).all()
 
     def loss(impl):

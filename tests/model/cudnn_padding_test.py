@@ -20,6 +20,7 @@ def test_pad_shapes_mask_and_invariance():
     same = _pad_for_cudnn(cfg, tokens, None, pos)
     assert same[0] is tokens and same[1] is None
     gd, params = init(cfg, jax.random.key(1))
-    ref = apply(gd, params, tokens)
-    padded = apply(gd, params, t, m, positions=p)[:, :35]
+    with jax.default_matmul_precision("highest"):  # GPUs default to TF32 for fp32 matmuls
+        ref = apply(gd, params, tokens)
+        padded = apply(gd, params, t, m, positions=p)[:, :35]
     np.testing.assert_allclose(np.asarray(padded), np.asarray(ref), rtol=1e-5, atol=1e-5)

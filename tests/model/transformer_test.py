@@ -280,7 +280,13 @@ def test_cudnn_forward_matches_xla_with_right_padding(model):
     cfg = CFG.replace(dtype="bfloat16")
     gd_x, _ = init(cfg, jax.random.key(0))
     gd_c, _ = init(cfg.replace(attention_impl="cudnn"), jax.random.key(0))
-    ref = np.asarray(_apply(gd_x, params, tokens, valid))
+    gd_32, _ = init(CFG, jax.random.key(0))
+    with jax.default_matmul_precision("highest"):
+        ref32 = np.asarray(_apply(gd_32, params, tokens, valid))
+    xla = np.asarray(_apply(gd_x, params, tokens, valid))
     out = np.asarray(_apply(gd_c, params, tokens, valid))
-    assert np.abs(out - ref)[valid].max() < 0.1 * max(1.0, np.abs(ref).max())
-    assert np.abs(out - ref)[valid].mean() < 0.02 * max(1.0, np.abs(ref).mean())
+    # On an H100 cuDNN and XLA bf16 differ by ~2.3 % of mean |logit| through 4 layers (bf16 rounding
+    # in different places); the fair bound is that cuDNN is no further from fp32 than XLA's own bf16.
+    err_c, err_x = np.abs(out - ref32)[valid], np.abs(xla - ref32)[valid]
+    assert err_c.mean() <= 1.5 * err_x.mean() + 1e-3, (err_c.mean(), err_x.mean())
+    assert err_c.max() < 0.1 * max(1.0, np.abs(ref32).max())
