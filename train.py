@@ -34,6 +34,11 @@ def main(argv):
     if _COORD.value or _DIST.value:
         jax.distributed.initialize(coordinator_address=_COORD.value, num_processes=_NPROC.value,
                                    process_id=_PID.value)
+    if cfg_dict.get("kind") == "tokenizer":  # configs/tokenizer_mjx.py: the LFQ image tokenizer
+        from dynin_jax.tokenizers.vision.lfq_trainer import run as run_tokenizer
+        last = run_tokenizer(cfg_dict, _WORKDIR.value)
+        print({k: v for k, v in last.items() if k in ("step", "loss", "l1", "psnr_batch") or k.startswith("eval/")})
+        return
     from dynin_jax.train import config as config_lib
     from dynin_jax.train.loop import run
     cfg = config_lib.from_dict(cfg_dict)
