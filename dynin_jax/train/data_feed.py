@@ -64,24 +64,38 @@ class BatchFeed:
         return self.sampler.stats
 
 
+def vision_encoder(cfg: TrainConfig, space: TokenSpace, cameras: int = 1):
+    """(encode uint8[..., H, W, 3] -> global ids, tokens per image span) for data.vision_tokenizer:
+    'color_grid' (parameter-free) or the path of a frozen LFQ / MAGViT-v2 tokenizer checkpoint."""
+    d = cfg.data
+    if d.vision_tokenizer == "color_grid":
+        grid = ColorGridTokenizer(space, patch=d.patch)
+        encode, per_image, what = grid.encode, grid.num_tokens(d.image_size, d.image_size), f"patch {d.patch}"
+    else:
+        from dynin_jax.tokenizers.vision.checkpoint_io import load_tokenizer
+        if not os.path.exists(d.vision_tokenizer):
+            raise FileNotFoundError(f"data.vision_tokenizer={d.vision_tokenizer!r}: no such tokenizer "
+                                    "checkpoint (train one with configs/tokenizer_mjx.py or import "
+                                    "MAGViT-v2 weights), or use 'color_grid'")
+        encode, _, info = load_tokenizer(d.vision_tokenizer, space=space)
+        per_image, what = info["num_tokens"](d.image_size, d.image_size), f"tokenizer {d.vision_tokenizer}"
+    n_img = per_image * cameras
+    if n_img != cfg.layout.image_tokens:
+        raise ValueError(f"layout.image_tokens={cfg.layout.image_tokens} but data.image_size="
+                         f"{d.image_size} with {what} and {cameras} camera(s) gives {n_img} tokens")
+    return encode, n_img
+
+
 def build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchFeed:
     space = cfg.token_space()
     d = cfg.data
-    if d.vision_tokenizer != "color_grid":
-        raise NotImplementedError(
-            f"data.vision_tokenizer={d.vision_tokenizer!r} is not available yet (vision tokenizer "
-            "issue); use 'color_grid'")
     if d.source == "mcap":
         return build_shard_feed(cfg, layouts)
     episodes = generate_dataset(d.seed, d.num_episodes, image_size=d.image_size,
                                 num_steps=d.episode_steps)
-    vision = ColorGridTokenizer(space, patch=d.patch)
-    n_img = vision.num_tokens(d.image_size, d.image_size)
-    if n_img != cfg.layout.image_tokens:
-        raise ValueError(f"layout.image_tokens={cfg.layout.image_tokens} but data.image_size="
-                         f"{d.image_size} with patch {d.patch} gives {n_img} tokens per image")
+    encode_images, _ = vision_encoder(cfg, space)
     text = load_text_tokenizer(d.text_tokenizer, space)
-    tokenized = [tokenize_episode(ep, vision.encode, text.encode) for ep in episodes]
+    tokenized = [tokenize_episode(ep, encode_images, text.encode) for ep in episodes]
     sampler = ExampleSampler(tokenized, compute_action_stats(episodes), space, cfg.tokens.num_bins,
                              d.action_horizon, cfg.layout.tu_frames)
     return BatchFeed(sampler, layouts, space, d.batch_size, d.seed)
@@ -176,11 +190,7 @@ def build_shard_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> 
         raise FileNotFoundError(f"data.path={d.path!r} does not exist (convert OXE with "
                                 "python -m dynin_jax.data.convert --out DIR)")
     opts = pipeline_options(d.path)
-    vision = ColorGridTokenizer(space, patch=d.patch)
-    n_img = vision.num_tokens(d.image_size, d.image_size) * len(opts["cameras"])
-    if n_img != cfg.layout.image_tokens:
-        raise ValueError(f"layout.image_tokens={cfg.layout.image_tokens} but data.image_size={d.image_size} "
-                         f"with patch {d.patch} and cameras {opts['cameras']} gives {n_img} tokens per image")
+    encode_images, _ = vision_encoder(cfg, space, cameras=len(opts["cameras"]))
     text = load_text_tokenizer(d.text_tokenizer, space)
     rpp = int(opts["ranks_per_process"] or jax.local_device_count())
     n_proc = jax.process_count()
@@ -190,7 +200,7 @@ def build_shard_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> 
     schedule = ObjectiveSchedule(cfg.objectives.exposure, cfg.objectives.requests_per_step)
     p = jax.process_index()
     pipe = build_pipeline(
-        d.path, opts["mixture"], encode_images=vision.encode, encode_text=text.encode, space=space,
+        d.path, opts["mixture"], encode_images=encode_images, encode_text=text.encode, space=space,
         num_bins=cfg.tokens.num_bins, horizon=d.action_horizon, tu_frames=cfg.layout.tu_frames,
         image_size=d.image_size, ranks=range(p * rpp, (p + 1) * rpp), num_ranks=n_proc * rpp,
         per_rank_batch=d.batch_size // (n_proc * rpp), seed=d.seed, request_fn=_RequestMap(schedule),
