@@ -1,0 +1,109 @@
+"""Collect scripted-expert demos for a suite (both cameras, 7-D actions, proprio, instruction, success).
+
+    python -m dynin_jax.envs.mjx_libero.collect --suite libero_spatial --episodes 50 --out DIR
+
+Episode i of a task starts from the task's stored initial state i (LIBERO's protocol), ends at the first
+step whose goal holds (LIBERO's demos stop there) or at the suite's step limit. Writes one MCAP shard
+per task under DIR/<suite>/ (see demo_writer.py) and DIR/<suite>/summary.json (success per task).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: int, backend: str = "c",
+                 only_success: bool = False, progress=None):
+    """Yields Demo records for init states 0..episodes-1 of one task."""
+    import jax
+
+    from .demo_writer import Demo
+    from .env import make
+    from .experts import Expert
+    env = None
+    for start in range(0, episodes, num_envs):
+        ids = np.arange(start, min(start + num_envs, episodes))
+        if env is None or env.num_envs != len(ids):
+            env = make(task_name, num_envs=len(ids), backend=backend, init="fixed",
+                       cameras=("agentview", "robot0_eye_in_hand"), image_size=image_size)
+            expert = Expert(env)
+        state = env.reset(jax.random.split(jax.random.key(0), len(ids)), init_ids=ids)
+        es = expert.reset(state)
+        obs = env.observe(state)
+        frames, acts = [], []
+        for _ in range(env.max_steps):
+            action, es = expert.act(state, es)
+            frames.append({k: np.asarray(obs[k]) for k in ("agentview_image", "robot0_eye_in_hand_image", "state",
+                                                            "robot0_joint_pos")})
+            acts.append(np.asarray(action))
+            state, obs, _, done, _ = env.step(state, action)
+            if np.all(np.asarray(done)):
+                break
+        frames.append({k: np.asarray(obs[k]) for k in frames[0]})
+        t_end = np.asarray(state.t)
+        success = np.asarray(state.success)
+        for j, init_id in enumerate(ids):
+            if progress is not None:
+                progress.update(1)
+            if only_success and not success[j]:
+                continue
+            T = int(t_end[j])
+            yield Demo(suite=env.task.suite, task=env.task.name, instruction=env.instruction, init_id=int(init_id),
+                       success=bool(success[j]),
+                       agentview=np.stack([f["agentview_image"][j] for f in frames[:T + 1]]),
+                       wrist=np.stack([f["robot0_eye_in_hand_image"][j] for f in frames[:T + 1]]),
+                       actions=np.stack([a[j] for a in acts[:T]]).astype(np.float32),
+                       state=np.stack([f["state"][j] for f in frames[:T + 1]]).astype(np.float32),
+                       joint_pos=np.stack([f["robot0_joint_pos"][j] for f in frames[:T + 1]]).astype(np.float32))
+
+
+def main(argv=None) -> int:
+    from tqdm import tqdm
+
+    from .demo_writer import DemoWriter
+    from .tasks import suite_tasks
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", required=True, help="libero_spatial | libero_object")
+    ap.add_argument("--episodes", type=int, default=50, help="episodes per task (init states 0..N-1, at most 50)")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--tasks", default="", help="comma-separated task indices (default: all 10)")
+    ap.add_argument("--num-envs", type=int, default=10, help="episodes simulated together")
+    ap.add_argument("--image-size", type=int, default=128, help="128 or 256 (square)")
+    ap.add_argument("--backend", default="c", choices=("c", "mjx"))
+    ap.add_argument("--only-success", action="store_true", help="drop failed episodes")
+    ap.add_argument("--format", default=None, choices=(None, "mcap", "npz"))
+    args = ap.parse_args(argv)
+    if not 1 <= args.episodes <= 50:
+        ap.error("--episodes must be in 1..50 (50 stored initial states per task)")
+    tasks = suite_tasks(args.suite)
+    if args.tasks:
+        tasks = [tasks[int(i)] for i in args.tasks.split(",")]
+    summary = {}
+    t0 = time.time()
+    with DemoWriter(args.out, args.suite, format=args.format) as writer, \
+            tqdm(total=args.episodes * len(tasks), unit="ep", desc=args.suite, file=sys.stderr) as bar:
+        for task in tasks:
+            ok = n = 0
+            for demo in collect_task(task.full_name, args.episodes, num_envs=args.num_envs,
+                                     image_size=args.image_size, backend=args.backend,
+                                     only_success=args.only_success, progress=bar):
+                writer.add(demo)
+                ok += demo.success
+                n += 1
+            summary[task.name] = {"index": task.index, "episodes": n, "success": ok}
+            bar.set_postfix_str(f"task {task.index}: {ok}/{n}")
+    summary_path = os.path.join(args.out, args.suite, "summary.json")
+    with open(summary_path, "w") as f:
+        json.dump({"suite": args.suite, "seconds": round(time.time() - t0, 1), "tasks": summary}, f, indent=1)
+    print(json.dumps({"suite": args.suite, "paths": writer.paths, "summary": summary_path}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

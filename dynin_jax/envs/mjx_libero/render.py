@@ -1,0 +1,151 @@
+"""Cameras: `agentview` and `robot0_eye_in_hand` RGB, batched.
+
+CPU path: one `mujoco.Renderer` per (camera size), looping over worlds (offscreen EGL or OSMesa; set
+MUJOCO_GL). GPU path: MJX-Warp batch ray tracer (`mjx.create_render_context` / `mjx.render`), only with
+`impl='warp'`. Both give MuJoCo's upright picture, then apply the image convention:
+  'libero'  : what LIBERO-trained VLAs see: robosuite's OpenGL buffer (upside down) rotated 180 deg by the
+              eval scripts (`img[::-1, ::-1]`), i.e. the upright view mirrored left-right;
+  'upright' : the camera's true view;  'opengl': robosuite's raw buffer (upside down).
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+
+import numpy as np
+
+CONVENTIONS = ("libero", "upright", "opengl")
+MAX_SIZE = 512          # the scene's offscreen buffer (visual/global offwidth, offheight)
+MIN_SIZE = 16
+
+
+def check_size(size) -> tuple[int, int]:
+    if isinstance(size, (int, np.integer)):
+        size = (int(size), int(size))
+    if (not isinstance(size, (tuple, list)) or len(size) != 2
+            or not all(isinstance(s, (int, np.integer)) for s in size)):
+        raise ValueError(f"image_size must be an int or (height, width) ints, got {size!r}")
+    h, w = int(size[0]), int(size[1])
+    if not (MIN_SIZE <= h <= MAX_SIZE and MIN_SIZE <= w <= MAX_SIZE):
+        raise ValueError(f"image_size {h}x{w} is outside what the renderer can make "
+                         f"({MIN_SIZE}..{MAX_SIZE} pixels a side; LIBERO uses 128x128 or 256x256)")
+    return h, w
+
+
+def apply_convention(img_nhwc, convention: str):
+    if convention == "upright":
+        return img_nhwc
+    if convention == "libero":
+        return img_nhwc[:, :, ::-1]
+    if convention == "opengl":
+        return img_nhwc[:, ::-1]
+    raise ValueError(f"image_convention must be one of {CONVENTIONS}, got {convention!r}")
+
+
+def _gl_hint() -> str:
+    return ("offscreen rendering needs EGL or OSMesa: set MUJOCO_GL=egl (GPU or Mesa llvmpipe) or "
+            "MUJOCO_GL=osmesa (apt-get install libosmesa6) before importing mujoco")
+
+
+def gl_available() -> bool:
+    """True if a 16x16 offscreen context can be made (cached per process)."""
+    global _GL_OK
+    if _GL_OK is None:
+        try:
+            import mujoco
+            m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
+            r = mujoco.Renderer(m, 16, 16)
+            d = mujoco.MjData(m)
+            mujoco.mj_forward(m, d)
+            r.update_scene(d)
+            r.render()
+            _keep(r)
+            _GL_OK = True
+        except Exception:  # noqa: BLE001 - any GL failure means "not available"
+            _GL_OK = False
+    return _GL_OK
+
+
+_GL_OK = None
+_KEEP: list = []     # renderers live until exit; closed there while the GL modules still exist
+
+
+def _keep(renderer):
+    """Registers the closer after mujoco's own EGL atexit hook (which terminates the display), so ours runs first."""
+    if not _KEEP:
+        atexit.register(_close_renderers)
+    _KEEP.append(renderer)
+
+
+def _close_renderers():
+    while _KEEP:
+        r = _KEEP.pop()
+        try:
+            r.close()
+        except Exception:  # noqa: BLE001 - EGL teardown errors at exit are harmless
+            pass
+
+
+class CPURenderer:
+    """Renders MjData worlds one at a time. cameras: names; size: (H, W)."""
+
+    def __init__(self, model, cameras, size, convention="libero"):
+        import mujoco
+        if convention not in CONVENTIONS:
+            raise ValueError(f"image_convention must be one of {CONVENTIONS}, got {convention!r}")
+        self.h, self.w = check_size(size)
+        self.cameras, self.convention = tuple(cameras), convention
+        if not gl_available():
+            raise RuntimeError(f"no OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {_gl_hint()}")
+        for c in self.cameras:
+            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) < 0:
+                raise ValueError(f"unknown camera {c!r}")
+        self._r = mujoco.Renderer(model, self.h, self.w)
+        _keep(self._r)
+
+    def render(self, datas) -> dict:
+        """datas: list of MjData with current kinematics -> {camera: uint8[N, H, W, 3]}."""
+        out = {c: np.empty((len(datas), self.h, self.w, 3), np.uint8) for c in self.cameras}
+        for i, d in enumerate(datas):
+            for c in self.cameras:
+                self._r.update_scene(d, camera=c)
+                out[c][i] = self._r.render()
+        return {c: np.ascontiguousarray(apply_convention(v, self.convention)) for c, v in out.items()}
+
+
+class WarpBatchRenderer:  # pragma: no cover - needs warp-lang and a CUDA GPU
+    """MJX-Warp batch renderer for impl='warp' worlds: call inside jit on batched Data."""
+
+    def __init__(self, model, cameras, size, num_envs, convention="libero", depth=False):
+        import mujoco
+        from mujoco import mjx
+        self.h, self.w = check_size(size)
+        self.convention = convention
+        self.cam_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in cameras]
+        self.cameras = tuple(cameras)
+        self.rc = mjx.create_render_context(model, num_envs, cam_res=(self.w, self.h), render_rgb=True,
+                                            render_depth=depth, use_textures=True, use_shadows=False,
+                                            enabled_geom_groups=[0, 1, 2])
+
+    def render(self, m, d):
+        """Batched (warp) Data -> ({camera: uint8[N, H, W, 3]}, d)."""
+        import jax.numpy as jnp
+        from mujoco import mjx
+        rc = self.rc.pytree()
+        d = mjx.refit_bvh(m, d, rc)
+        rgb, _, d = mjx.render(m, d, rc)
+        out = {}
+        for c, cid in zip(self.cameras, self.cam_ids):
+            img = (jnp.clip(mjx.get_rgb(rc, cid, rgb), 0.0, 1.0) * 255).astype(jnp.uint8)
+            out[c] = apply_convention(img, self.convention)
+        return out, d
+
+    def depth(self, m, d, depth_scale: float = 10.0):
+        """Batched Data -> ({camera: float32[N, H, W] metres}, d) (upright view; needs depth=True)."""
+        from mujoco import mjx
+        rc = self.rc.pytree()
+        d = mjx.refit_bvh(m, d, rc)
+        _, depth, d = mjx.render(m, d, rc)
+        return {c: mjx.get_depth(rc, cid, depth, depth_scale)[..., 0] * depth_scale
+                for c, cid in zip(self.cameras, self.cam_ids)}, d
