@@ -21,21 +21,11 @@ schedule, 5.8k updates, lambda = (PO 1, WM 0.2, TU 0.05, GP 0.2).
 
 import ml_collections
 
-
-def _parse(arg: str) -> dict:
-    out = {}
-    for part in filter(None, (arg or "").split(",")):
-        key, _, value = part.partition("=")
-        out[key.strip()] = value.strip() if value else True
-    return out
+from dynin_jax.config_variants import parse_variants
 
 
 def get_config(arg: str = ""):
-    args = _parse(arg)
-    known = {"tiny", "segment", "preset", "data"}
-    unknown = set(args) - known
-    if unknown:
-        raise ValueError(f"unknown config variant(s) {sorted(unknown)}; expected {sorted(known)}")
+    args = parse_variants(arg, {"tiny", "segment", "preset", "data"})
     c = ml_collections.ConfigDict()
 
     c.model = dict(preset=args.get("preset", "8b"), dtype="bfloat16", param_dtype="float32",

@@ -17,21 +17,11 @@ dynin_jax/tokenizers/vision/checkpoint_io.py).
 
 import ml_collections
 
-
-def _parse(arg: str) -> dict:
-    out = {}
-    for part in filter(None, (arg or "").split(",")):
-        key, _, value = part.partition("=")
-        out[key.strip()] = value.strip() if value else True
-    return out
+from dynin_jax.config_variants import parse_variants
 
 
 def get_config(arg: str = ""):
-    args = _parse(arg)
-    known = {"tiny", "downsample", "bits", "size", "steps", "minutes", "batch", "ch"}
-    unknown = set(args) - known
-    if unknown:
-        raise ValueError(f"unknown config variant(s) {sorted(unknown)}; expected {sorted(known)}")
+    args = parse_variants(arg, {"tiny", "downsample", "bits", "size", "steps", "minutes", "batch", "ch"})
     c = ml_collections.ConfigDict()
     c.kind = "tokenizer"  # train.py dispatches on this to dynin_jax.tokenizers.vision.lfq_trainer.run
     c.model = dict(preset="small", downsample=8, ch=64, bits=13, num_res_blocks=2, num_groups=32,

@@ -95,6 +95,18 @@ def _bounds(low, high, *, prefix: str = "") -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def check_bound_values(low: Sequence[float], high: Sequence[float], label: str) -> None:
+    """Per-channel bounds of a stats record: finite, high >= low. `label` prefixes the messages
+    ("ActionStats." -> "ActionStats.low[3]=nan is not finite")."""
+    for name, vals in (("low", low), ("high", high)):
+        for j, x in enumerate(vals):
+            if not math.isfinite(x):
+                raise ValueError(f"{label}{name}[{j}]={x} is not finite")
+    for j, (lo, hi) in enumerate(zip(low, high)):
+        if hi < lo:
+            raise ValueError(f"{label}high[{j}]={hi} < low[{j}]={lo}")
+
+
 def _dims(dims: Sequence[int], d: int, field: str) -> tuple[int, ...]:
     out = tuple(int(i) for i in dims)
     for i in out:
@@ -211,13 +223,7 @@ class ActionStats:
                              "(zero_dims are motion channels)")
         for j in gripper:
             low[j], high[j] = 0.0, 1.0
-        for name, vals in (("low", low), ("high", high)):
-            for j, x in enumerate(vals):
-                if not math.isfinite(x):
-                    raise ValueError(f"ActionStats.{name}[{j}]={x} is not finite")
-        for j, (lo, hi) in enumerate(zip(low, high)):
-            if hi < lo:
-                raise ValueError(f"ActionStats.high[{j}]={hi} < low[{j}]={lo}")
+        check_bound_values(low, high, "ActionStats.")
         object.__setattr__(self, "low", tuple(low))
         object.__setattr__(self, "high", tuple(high))
         object.__setattr__(self, "gripper_dims", gripper)

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from typing import Any
 
 import numpy as np
 
-from dynin_jax.tokenizers.action import _check_finite, uniform_detokenize, uniform_tokenize
+from dynin_jax.tokenizers.action import (_check_finite, check_bound_values, uniform_detokenize,
+                                         uniform_tokenize)
 from dynin_jax.tokens import TokenSpace
 
 
@@ -53,13 +53,7 @@ class SensorSpec:
             raise ValueError(f"SensorSpec {self.name!r}: low must be non-empty")
         if len(high) != len(low):
             raise ValueError(f"SensorSpec {self.name!r}: len(high) {len(high)} != len(low) {len(low)}")
-        for field, vals in (("low", low), ("high", high)):
-            for j, x in enumerate(vals):
-                if not math.isfinite(x):
-                    raise ValueError(f"SensorSpec {self.name!r}: {field}[{j}]={x} is not finite")
-        for j, (lo, hi) in enumerate(zip(low, high)):
-            if hi < lo:
-                raise ValueError(f"SensorSpec {self.name!r}: high[{j}]={hi} < low[{j}]={lo}")
+        check_bound_values(low, high, f"SensorSpec {self.name!r}: ")
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
 
