@@ -22,8 +22,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from dynin_jax.objectives import LayoutConfig, LayoutSpec, make_layout
-from dynin_jax.objectives.layouts import SPECIAL_TOKENS, Span
-from dynin_jax.tokens import CONTROL_NAMES, Modality, TokenSpace
+from dynin_jax.objectives.layouts import Span, fixed_token_id
+from dynin_jax.tokens import Modality, TokenSpace
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,14 +132,6 @@ def joint_layout(cfg: LayoutConfig, *, goal: bool) -> DecodeLayout:
 
 
 # ---- query assembly ---------------------------------------------------------------------------
-def fixed_token_id(token: str, space: TokenSpace) -> int:
-    if token in CONTROL_NAMES:
-        return space.control_id(token)
-    if token in SPECIAL_TOKENS:
-        return getattr(space, f"{token}_id")
-    raise ValueError(f"unknown fixed token {token!r}")
-
-
 def instruction_span(ids_per_row: Sequence[Sequence[int]], length: int, space: TokenSpace) -> np.ndarray:
     """BOS + text ids + EOS, EOS-padded to `length` (as `objectives.serialize`): int32[N, length]."""
     out = np.full((len(ids_per_row), length), space.eos_id, np.int32)

@@ -32,10 +32,19 @@ from __future__ import annotations
 import dataclasses
 import enum
 
-from dynin_jax.tokens import Modality
+from dynin_jax.tokens import CONTROL_NAMES, Modality, TokenSpace
 
 ROLES = ("fixed", "context", "target")
 SPECIAL_TOKENS = ("bos", "eos", "soi", "eoi")  # resolved through TokenSpace.<name>_id
+
+
+def fixed_token_id(token: str, space: TokenSpace) -> int:
+    """Global id of a fixed span's token: a robot control name or one of SPECIAL_TOKENS."""
+    if token in CONTROL_NAMES:
+        return space.control_id(token)
+    if token in SPECIAL_TOKENS:
+        return getattr(space, f"{token}_id")
+    raise ValueError(f"unknown fixed token {token!r}")
 
 
 class Objective(str, enum.Enum):

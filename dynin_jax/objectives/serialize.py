@@ -23,8 +23,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from dynin_jax.objectives.layouts import SPECIAL_TOKENS, LayoutSpec, Objective, Span
-from dynin_jax.tokens import CONTROL_NAMES, Modality, TokenSpace
+from dynin_jax.objectives.layouts import LayoutSpec, Objective, Span, fixed_token_id
+from dynin_jax.tokens import Modality, TokenSpace
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,14 +60,6 @@ def _source_key(span: Span) -> str:
     if span.name == "action":
         return "actions"
     return span.name
-
-
-def _fixed_id(token: str, space: TokenSpace) -> int:
-    if token in CONTROL_NAMES:
-        return space.control_id(token)
-    if token in SPECIAL_TOKENS:
-        return getattr(space, f"{token}_id")
-    raise ValueError(f"unknown fixed token {token!r}")
 
 
 def _ids(example: Mapping, key: str, objective: Objective) -> np.ndarray:
@@ -113,7 +105,7 @@ def _span_tokens(span: Span, example: Mapping, layout: LayoutSpec, space: TokenS
                  num_bins: int | None) -> np.ndarray:
     o, name = layout.objective, span.name
     if span.role == "fixed":
-        return np.full((1,), _fixed_id(span.token, space), np.int64)
+        return np.full((1,), fixed_token_id(span.token, space), np.int64)
 
     if name == "instruction":
         x = _ids(example, "instruction", o)
