@@ -73,7 +73,8 @@ def _train_config(args, downsample: int, total_steps: int, time_limit_s: float):
     d = mod.get_config(f"downsample={downsample}").to_dict()
     d["model"].update(ch=args.ch, dtype=args.dtype, num_res_blocks=args.num_res_blocks,
                       num_groups=min(32, args.ch))
-    d["data"].update(image_size=args.train_size, batch_size=args.train_batch, heldout_size=args.heldout)
+    d["data"].update(image_size=args.train_size, batch_size=args.train_batch, heldout_size=args.heldout,
+                     source=args.source, frames_path=args.frames_path)
     d["optim"].update(total_steps=total_steps, warmup_steps=min(500, max(1, total_steps // 20)))
     if args.peak_lr > 0:
         d["optim"]["peak_lr"] = args.peak_lr
@@ -94,7 +95,8 @@ def _calibrate_step_time(cfg_dict, steps: int = 20) -> tuple[float, float]:
     params = jax.device_put(magvit.init_params(mcfg, jax.random.key(0)))
     state = (params, tx.init(params), jnp.zeros((mcfg.codebook_size,), jnp.int32))
     step = lfq_trainer.make_train_step(tx, mcfg, cfg.loss)
-    src = make_image_source(cfg.data.source, batch_size=cfg.data.batch_size, image_size=cfg.data.image_size)
+    src = make_image_source(cfg.data.source, batch_size=cfg.data.batch_size, image_size=cfg.data.image_size,
+                            frames_path=cfg.data.frames_path, heldout_every=cfg.data.heldout_every)
     t = time.perf_counter()
     *state, m = step(*state, jnp.asarray(src(0)))
     jax.block_until_ready(m)
@@ -128,6 +130,7 @@ def train(args):
               psnr=round(last.get("eval/psnr", float("nan")), 3), ssim=round(last.get("eval/ssim", float("nan")), 4),
               code_usage=round(last.get("eval/usage", float("nan")), 4),
               perplexity=round(last.get("eval/perplexity", float("nan")), 1), heldout=args.heldout,
+              source=args.source,
               workdir=workdir)
 
 
@@ -146,6 +149,9 @@ def main():
     p.add_argument("--ch", type=int, default=32, help="small tokenizer width (GPU: 64)")
     p.add_argument("--num_res_blocks", type=int, default=1, help="GPU: 2")
     p.add_argument("--heldout", type=int, default=256)
+    p.add_argument("--source", default="scenes", choices=("scenes", "reach", "frames"),
+                   help="training images: generated scenes, reach frames, or simulator renders (--frames_path)")
+    p.add_argument("--frames_path", default="", help="--source frames: mjx_libero demo shard dir / .npz")
     p.add_argument("--peak_lr", type=float, default=0.0, help="> 0 overrides configs/tokenizer_mjx.py (1e-3)")
     p.add_argument("--workdir", default="")
     p.add_argument("--cache_dir", default="/tmp/jax_cache_vision_bench",

@@ -6,9 +6,13 @@
 
 import os as _os
 
-# Offscreen rendering without a display: EGL (GPU, or Mesa's software EGL). Must precede `import mujoco`.
+# Offscreen rendering without a display: EGL (GPU, or Mesa's software EGL), else OSMesa. Must precede
+# `import mujoco`, which fails outright when MUJOCO_GL names a library that is absent; with neither,
+# rendering is disabled (physics still works; the CPU renderer then raises a clear error).
 if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
-    _os.environ["MUJOCO_GL"] = "egl"
+    import ctypes.util as _cu
+    _os.environ["MUJOCO_GL"] = ("egl" if _cu.find_library("EGL") else
+                                "osmesa" if _cu.find_library("OSMesa") else "disable")
 
 from .env import Env, EnvConfig, EnvState, make  # noqa: E402
 from .scene import SimConfig  # noqa: E402

@@ -4,7 +4,7 @@ Sections:
   model   `preset` "small" (MagvitConfig.small: downsample, ch, bits, num_res_blocks, num_groups) or
           "upstream"; `dtype`; `overrides` (any MagvitConfig field, applied last)
   tokens  token space name (its vision block must hold 2^bits codes)
-  data    image source ("scenes" | "reach"), image size, batch size, held-out set size, seed
+  data    image source ("scenes" | "reach" | "frames"), image size, batch size, held-out set size, seed
   loss    L1/L2 reconstruction weights, LFQ commitment and entropy weights, entropy mode
   optim   AdamW with warm-up + cosine decay, global-norm clipping
   run     steps, wall-clock limit, logging/eval/checkpoint cadence, seed, progress bar
@@ -58,11 +58,15 @@ class DataSection:
     heldout_size: int = 256
     seed: int = 0
     reach_episodes: int = 256  # "reach": frames of this many generated episodes
+    frames_path: str = ""      # "frames": demo shard directory / .mcap / .npz of simulator renders
+    heldout_every: int = 10    # "frames": every heldout_every-th episode is held out (never trained on)
 
     def __post_init__(self):
-        for f in ("image_size", "batch_size", "heldout_size", "reach_episodes"):
+        for f in ("image_size", "batch_size", "heldout_size", "reach_episodes", "heldout_every"):
             if getattr(self, f) <= 0:
                 raise ValueError(f"data.{f}={getattr(self, f)} must be > 0")
+        if self.source == "frames" and not self.frames_path:
+            raise ValueError("data.source='frames' needs data.frames_path (demo shard directory, .mcap or .npz)")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -120,9 +120,11 @@ def run(cfg: TokenizerTrainConfig | Mapping[str, Any], workdir: str, *, image_so
     mcfg, space, d, r = cfg.magvit_config(), cfg.token_space(), cfg.data, cfg.run
     os.makedirs(workdir, exist_ok=True)
     source = image_source or make_image_source(d.source, batch_size=d.batch_size, image_size=d.image_size,
-                                               seed=d.seed, reach_episodes=d.reach_episodes)
+                                               seed=d.seed, reach_episodes=d.reach_episodes,
+                                               frames_path=d.frames_path, heldout_every=d.heldout_every)
     if heldout is None:
-        heldout = heldout_images(d.source, num=d.heldout_size, image_size=d.image_size, seed=d.seed)
+        heldout = heldout_images(d.source, num=d.heldout_size, image_size=d.image_size, seed=d.seed,
+                                 frames_path=d.frames_path, heldout_every=d.heldout_every)
     heldout = np.asarray(heldout)
     magvit.check_images(heldout, mcfg)
 
