@@ -8,7 +8,9 @@ from dynin_jax.envs import mjx_libero
 from dynin_jax.envs.mjx_libero import experts
 
 
-@pytest.mark.parametrize("name", mjx_libero.list_tasks())
+# libero_10 has its own smoke/slow tests (mjx_libero_long_expert_test.py): its episodes are 2-4x longer.
+@pytest.mark.parametrize("name", mjx_libero.list_tasks("libero_spatial") + mjx_libero.list_tasks("libero_object")
+                         + mjx_libero.list_tasks("libero_goal"))
 def test_goal_false_at_reset_true_after_expert(name):
     env = mjx_libero.make(name, num_envs=50, backend="c")
     state = env.reset(jax.random.split(jax.random.key(0), 50), init_ids=np.arange(50))

@@ -1,4 +1,4 @@
-"""Batched LIBERO-Spatial / LIBERO-Object in MuJoCo (C backend on CPU, MJX on GPU).
+"""Batched LIBERO (Spatial, Object, Goal, Long) in MuJoCo (C backend on CPU, MJX on GPU).
 
     from dynin_jax.envs import mjx_libero
     env = mjx_libero.make('libero_spatial/0', num_envs=4, backend='c')
@@ -17,14 +17,14 @@ if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
 from .env import Env, EnvConfig, EnvState, make  # noqa: E402
 from .scene import SimConfig  # noqa: E402
 from .controller import OSCConfig  # noqa: E402
-from .tasks import TASKS, SUITES, get_task, suite_tasks  # noqa: E402
+from .tasks import SUITE_ALIASES, SUITES, TASKS, get_task, suite_tasks  # noqa: E402
 
 
 def list_tasks(suite: str | None = None) -> list[str]:
-    """Full task names ('<suite>/<file name>'), LIBERO order."""
+    """Full task names ('<suite>/<file name>'), LIBERO order; suite may be an alias ('goal')."""
     suites = SUITES if suite is None else (suite,)
     return [t.full_name for s in suites for t in suite_tasks(s)]
 
 
-__all__ = ["Env", "EnvConfig", "EnvState", "OSCConfig", "SimConfig", "SUITES", "TASKS", "get_task", "list_tasks",
-           "make", "suite_tasks"]
+__all__ = ["Env", "EnvConfig", "EnvState", "OSCConfig", "SimConfig", "SUITES", "SUITE_ALIASES", "TASKS", "get_task",
+           "list_tasks", "make", "suite_tasks"]

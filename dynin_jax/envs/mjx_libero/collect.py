@@ -67,9 +67,10 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     from .demo_writer import DemoWriter
-    from .tasks import suite_tasks
+    from .tasks import canonical_suite, suite_tasks
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--suite", required=True, help="libero_spatial | libero_object")
+    ap.add_argument("--suite", required=True,
+                    help="libero_spatial | libero_object | libero_goal | libero_10 (or spatial/object/goal/long)")
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task (init states 0..N-1, at most 50)")
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--tasks", default="", help="comma-separated task indices (default: all 10)")
@@ -81,6 +82,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not 1 <= args.episodes <= 50:
         ap.error("--episodes must be in 1..50 (50 stored initial states per task)")
+    try:
+        args.suite = canonical_suite(args.suite)
+    except ValueError as e:
+        ap.error(str(e))
     tasks = suite_tasks(args.suite)
     if args.tasks:
         tasks = [tasks[int(i)] for i in args.tasks.split(",")]

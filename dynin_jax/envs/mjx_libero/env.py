@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import controller, init_states, predicates, render, scene
+from . import controller, init_states, perturb as perturb_lib, predicates, render, scene
 from . import xp as xpl
 from .layout import make_sampler
 from .readout import Readout
@@ -42,6 +42,7 @@ class EnvState:
     done: Any          # bool[N]
     success: Any       # bool[N]
     init_id: Any       # int32[N] index of the fixed initial state (-1 for random layouts)
+    pert: Any = None   # per-env perturbation draws (dict of [N, ...] arrays; perturb.Perturber.draw), or None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +57,7 @@ class EnvConfig:
     image_convention: str = "libero"
     renderer: str = "auto"              # 'cpu' | 'warp' | 'auto' (warp when impl='warp')
     settle_steps: int = 10              # no-op steps after a random layout (LIBERO's num_steps_wait)
+    perturb: Any = None                 # perturb.Perturbation (or 'camera=2,light=1'); None = LIBERO as is
 
 
 class Env:
@@ -71,10 +73,17 @@ class Env:
                 raise ValueError(f"unknown camera {c!r}; available: {scene.CAMERAS}")
         if cfg.cameras:
             render.check_size(cfg.image_size)
+        pert = perturb_lib.parse_perturb(cfg.perturb) if cfg.perturb is not None else None
+        pert = pert if pert else None
+        cfg = dataclasses.replace(cfg, perturb=pert)
         self.task, self.num_envs, self.cfg = task, int(num_envs), cfg
-        self.instruction = task.instruction
         self.max_steps = task.max_steps
-        self.model, self.index = scene.compile_task(task, cfg.sim)
+        if pert is not None and pert.background:
+            self.model, self.index = _compile_with_backgrounds(task, cfg.sim)
+        else:
+            self.model, self.index = scene.compile_task(task, cfg.sim)
+        self._perturber = perturb_lib.Perturber(pert, task, self.model, self.index) if pert is not None else None
+        self.instruction = self.instruction_for()
         res = predicates.Resolver(task, self.model, self.index)
         self._goal = predicates.compile_goal(task.goal, res)
         self.contact_pairs = np.array(res.pairs, dtype=np.int32).reshape(-1, 2)
@@ -90,6 +99,11 @@ class Env:
         if cfg.cameras:
             use_warp = cfg.renderer == "warp" or (cfg.renderer == "auto" and cfg.backend == "mjx" and cfg.impl == "warp")
             if use_warp:
+                visual = [f for f in ("camera", "light", "background") if pert is not None and getattr(pert, f)]
+                if visual:
+                    raise NotImplementedError(
+                        f"perturbation families {visual} are applied by the CPU renderer only (per-env model "
+                        f"overrides); use renderer='cpu' with the MJX backend, or drop them")
                 self._renderer = render.WarpBatchRenderer(self.model, cfg.cameras, cfg.image_size, self.num_envs,
                                                           cfg.image_convention)
             else:
@@ -99,6 +113,23 @@ class Env:
             p = self.physics
             self._mjx_init = jax.jit(jax.vmap(p.init_one))
             self._mjx_step = jax.jit(self._step_mjx)
+
+    # -- instructions -------------------------------------------------------------------------------
+    def instruction_for(self, track: str | None = None) -> str:
+        """track None: the env's instruction (the eval prompt, or its language-perturbed rewrite, variant 0);
+        else the instruction track 'direct' | 'commonsense' | 'indirect' (instructions.TRACKS)."""
+        if track is not None:
+            from . import instructions
+            return instructions.get(self.task, track)
+        if self._perturber is None:
+            return self.task.instruction
+        return self._perturber.instruction(None, 0)
+
+    def instructions(self, state: EnvState) -> list:
+        """Per-env instructions (language perturbation variants drawn from the reset keys)."""
+        if self._perturber is None:
+            return [self.instruction] * self.num_envs
+        return [self._perturber.instruction(state.pert, i) for i in range(self.num_envs)]
 
     # -- initial states -----------------------------------------------------------------------------
     @property
@@ -138,6 +169,12 @@ class Env:
             qpos = np.asarray(self._sample_batch(keys))
             settle = self.cfg.settle_steps
         qpos = qpos.astype(np.float64)
+        pert = None
+        if self._perturber is not None:
+            pert = self._perturber.draw(keys)
+            qpos = self._perturber.apply_qpos(qpos, pert)
+            if self._perturber.needs_settle:
+                settle = max(settle, self.cfg.settle_steps)
         q_null = qpos[:, self.index.arm_qpos]
         grip = -np.ones((n,))
         if self.cfg.backend == "c":
@@ -149,7 +186,7 @@ class Env:
         xpn = np if self.cfg.backend == "c" else jnp
         state = EnvState(physics=phys, ro=ro, grip=xpn.asarray(grip), q_null=xpn.asarray(q_null),
                          t=xpn.zeros((n,), xpn.int32), done=xpn.zeros((n,), bool), success=xpn.zeros((n,), bool),
-                         init_id=xpn.asarray(ids))
+                         init_id=xpn.asarray(ids), pert=pert)
         if settle:
             wait = np.zeros((n, 7), np.float32)
             wait[:, 6] = -1.0
@@ -249,9 +286,18 @@ class Env:
                 datas = mjx.get_data(self.model, jax.device_get(state.physics))
                 if not isinstance(datas, list):
                     datas = [datas]
-            images = self._renderer.render(datas)
+            overrides = None
+            if self._perturber is not None and state.pert is not None:
+                pert = jax.device_get(state.pert)
+                overrides = [self._perturber.overrides(pert, i) for i in range(len(datas))]
+            images = self._renderer.render(datas, overrides)
         else:  # pragma: no cover - warp
             images, _ = self._renderer.render(self.physics.m, state.physics)
+        if (self._perturber is not None and self.cfg.perturb.noise and state.pert is not None
+                and "agentview" in images):
+            images = dict(images)
+            images["agentview"] = self._perturber.noise(np.asarray(images["agentview"]),
+                                                        jax.device_get(state.pert), np.asarray(state.t))
         return {f"{c}_image": v for c, v in images.items()}
 
     def _host_datas(self, state):
@@ -267,9 +313,18 @@ class Env:
         return self._goal(state.ro)
 
 
+@functools.lru_cache(maxsize=16)
+def _compile_with_backgrounds(task, sim):
+    """(MjModel, SceneIndex) of the task scene plus the background-perturbation textures (same physics)."""
+    import mujoco
+    m = mujoco.MjModel.from_xml_string(perturb_lib.augment_xml(scene.build_xml(task, sim)))
+    return m, scene.index_scene(task, m)
+
+
 def make(name: str, num_envs: int = 1, *, backend: str = "c", **kwargs) -> Env:
     """make('libero_spatial/<task name or index>', num_envs=N, backend='c'|'mjx', impl='jax'|'warp',
-    cameras=('agentview', 'robot0_eye_in_hand'), image_size=128, init='fixed'|'random', sim=SimConfig())."""
+    cameras=('agentview', 'robot0_eye_in_hand'), image_size=128, init='fixed'|'random', sim=SimConfig(),
+    perturb=Perturbation(...) | 'camera=2,light=1')."""
     fields = {f.name for f in dataclasses.fields(EnvConfig)}
     unknown = set(kwargs) - fields
     if unknown:

@@ -55,6 +55,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--suite", required=True)
     args = ap.parse_args(argv)
+    from .tasks import canonical_suite
+    args.suite = canonical_suite(args.suite)
     os.makedirs(_DIR, exist_ok=True)
     out = {"seed": np.int64(BASE_SEED)}
     for t in suite_tasks(args.suite):

@@ -45,14 +45,17 @@ def make_sampler(task, m: mujoco.MjModel, idx):
     heights = {inst: obj_lib.ASSETS[t][0].height for inst, t in task.objects}
     joint_ranges = {j: r for j, r in task.init_joints}
     plan = []
+    off = np.array(sc["offset"])
     for p in task.init:
+        if len(p.args) != 2:
+            continue  # (Open x) / (Turnon x): fixture joints, sampled from task.init_joints
         a, b = p.args
         if a not in obj_pos:
             continue  # fixtures are placed by the scene
         k = obj_pos[a]
         if b.startswith(ws + "_") and b[len(ws) + 1:] in task.regions:
             reg = task.regions[b[len(ws) + 1:]]
-            plan.append(("region", k, np.array(reg.centre), np.array(reg.half), reg.yaw, surface))
+            plan.append(("region", k, np.array(reg.centre) + off, np.array(reg.half), reg.yaw, surface))
         elif b in obj_pos:
             plan.append(("object", k, obj_pos[b], heights[b]))
         elif b in idx.site_ids:

@@ -101,17 +101,56 @@ class CPURenderer:
         for c in self.cameras:
             if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) < 0:
                 raise ValueError(f"unknown camera {c!r}")
+        self._m = model
         self._r = mujoco.Renderer(model, self.h, self.w)
         _keep(self._r)
 
-    def render(self, datas) -> dict:
-        """datas: list of MjData with current kinematics -> {camera: uint8[N, H, W, 3]}."""
+    def render(self, datas, overrides=None) -> dict:
+        """datas: list of MjData with current kinematics -> {camera: uint8[N, H, W, 3]}.
+
+        overrides: optional list (one per world) of [(model field, row, value)] set on the model while that
+        world is drawn (per-env cameras, lights, materials: see perturb.Perturber.overrides), then restored.
+        """
+        import mujoco
         out = {c: np.empty((len(datas), self.h, self.w, 3), np.uint8) for c in self.cameras}
         for i, d in enumerate(datas):
-            for c in self.cameras:
-                self._r.update_scene(d, camera=c)
-                out[c][i] = self._r.render()
+            ov = overrides[i] if overrides is not None else None
+            saved = None
+            if ov:
+                saved = apply_overrides(self._m, ov)
+                mujoco.mj_camlight(self._m, d)
+            try:
+                for c in self.cameras:
+                    self._r.update_scene(d, camera=c)
+                    out[c][i] = self._r.render()
+            finally:
+                if saved is not None:
+                    apply_overrides(self._m, saved)
+                    mujoco.mj_camlight(self._m, d)
         return {c: np.ascontiguousarray(apply_convention(v, self.convention)) for c, v in out.items()}
+
+
+def _field(model, name):
+    """(array, row-indexable) for 'cam_pos' or 'vis.headlight.diffuse'."""
+    obj = model
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def apply_overrides(model, overrides) -> list:
+    """Sets [(field, row, value)] on an MjModel in place; returns the overrides that restore the old values.
+    row None = the whole field (e.g. 'vis.headlight.ambient'); else an int or slice into its first axis."""
+    saved = []
+    for name, row, value in overrides:
+        arr = _field(model, name)
+        if row is None:
+            saved.append((name, None, np.array(arr, copy=True)))
+            arr[...] = value
+        else:
+            saved.append((name, row, np.array(arr[row], copy=True)))
+            arr[row] = value
+    return saved[::-1]
 
 
 class WarpBatchRenderer:  # pragma: no cover - needs warp-lang and a CUDA GPU

@@ -18,11 +18,20 @@ from .tasks import TaskSpec
 
 # Scene constants (reference/libero_tasks.md sections 1 and 4).
 TABLE_TOP_Z = 0.90
+_TABLETOP_CAM = ((0.6586, 0.0, 1.6104), (0.6380, 0.3048, 0.3048, 0.6380))
+_FLOOR_QUAT = (0.6182, 0.3432, 0.3432, 0.6182)
+# offset: workspace origin (x, y) added to its BDDL region coordinates; table: (centre x, centre y, half x, half y)
 SCENES = {
-    "tabletop": dict(robot_base=(-0.66, 0.0, 0.912), pedestal=True, surface_z=TABLE_TOP_Z,
-                     agentview=((0.6586, 0.0, 1.6104), (0.6380, 0.3048, 0.3048, 0.6380))),
-    "floor": dict(robot_base=(-0.6, 0.0, 0.0), pedestal=False, surface_z=0.0,
-                  agentview=((0.8966, 0.0, 0.65), (0.6182, 0.3432, 0.3432, 0.6182))),
+    "tabletop": dict(robot_base=(-0.66, 0.0, 0.912), pedestal=True, surface_z=TABLE_TOP_Z, offset=(0.0, 0.0),
+                     table=(0.0, 0.0, 0.5, 0.6), agentview=_TABLETOP_CAM),
+    "floor": dict(robot_base=(-0.6, 0.0, 0.0), pedestal=False, surface_z=0.0, offset=(0.0, 0.0), table=None,
+                  agentview=((0.8966, 0.0, 0.65), _FLOOR_QUAT)),
+    "kitchen": dict(robot_base=(-0.66, 0.0, 0.912), pedestal=True, surface_z=TABLE_TOP_Z, offset=(0.0, 0.0),
+                    table=(0.0, 0.0, 0.5, 0.6), agentview=_TABLETOP_CAM),
+    "living_room": dict(robot_base=(-0.51, 0.0, 0.42), pedestal=False, surface_z=0.437, offset=(0.0, 0.0),
+                        table=(0.0, 0.0, 0.35, 0.8), agentview=((0.6066, 0.0, 0.96), _FLOOR_QUAT)),
+    "study": dict(robot_base=(-0.75, 0.0, 0.912), pedestal=True, surface_z=0.867, offset=(-0.2, 0.0),
+                  table=(-0.2, 0.0, 0.45, 0.6), agentview=((0.4586, 0.0, 1.6104), _TABLETOP_CAM[1])),
 }
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 
@@ -67,7 +76,8 @@ def _quat_yaw(yaw):
 def region_world(task: TaskSpec, region_name: str):
     """Centre (x, y), half extents and yaw range of a workspace region, in world coordinates."""
     r = task.regions[region_name]
-    return r.centre, r.half, r.yaw
+    ox, oy = SCENES[task.scene]["offset"]
+    return (r.centre[0] + ox, r.centre[1] + oy), r.half, r.yaw
 
 
 def build_xml(task: TaskSpec, sim: SimConfig = SimConfig()) -> str:
@@ -75,17 +85,22 @@ def build_xml(task: TaskSpec, sim: SimConfig = SimConfig()) -> str:
     arm_xml, act_xml = robot.panda_xml(sc["robot_base"], pedestal=sc["pedestal"])
     env = obj_lib.ENV_COLLIDE
     world = ""
-    if task.scene == "tabletop":
+    tab = sc["table"]
+    if tab is not None:
+        top = sc["surface_z"]
+        cx, cy, hx, hy = tab
         world += ('<geom name="floor" type="plane" size="3 3 0.1" rgba="0.72 0.72 0.72 1" contype="0" '
                   'conaffinity="0" group="1" material="floor_mat"/>')
-        world += (f'<geom name="table_top" type="plane" size="0.5 0.6 0.02" pos="0 0 {TABLE_TOP_Z}" '
+        world += (f'<geom name="table_top" type="plane" size="{hx} {hy} 0.02" pos="{cx} {cy} {top}" '
                   f'material="table_mat" {env}/>')
-        world += (f'<geom type="box" size="0.5 0.6 0.025" pos="0 0 {TABLE_TOP_Z - 0.026}" rgba="0.55 0.42 0.3 1" '
+        world += (f'<geom type="box" size="{hx} {hy} 0.025" pos="{cx} {cy} {top - 0.026}" rgba="0.55 0.42 0.3 1" '
                   'contype="0" conaffinity="0" group="1"/>')
+        leg = 0.5 * (top - 0.05)
         for sx in (-1, 1):
             for sy in (-1, 1):
-                world += (f'<geom type="box" size="0.025 0.025 0.43" pos="{sx * 0.45} {sy * 0.55} 0.43" '
-                          'rgba="0.4 0.3 0.2 1" contype="0" conaffinity="0" group="1"/>')
+                world += (f'<geom type="box" size="0.025 0.025 {leg:.4f}" pos="{cx + sx * (hx - 0.05):.4f} '
+                          f'{cy + sy * (hy - 0.05):.4f} {leg:.4f}" rgba="0.4 0.3 0.2 1" contype="0" conaffinity="0" '
+                          'group="1"/>')
         world += ('<geom type="box" size="0.02 2 1.5" pos="-1.6 0 1.5" rgba="0.82 0.82 0.8 1" contype="0" '
                   'conaffinity="0" group="1"/>')
     else:
@@ -94,14 +109,17 @@ def build_xml(task: TaskSpec, sim: SimConfig = SimConfig()) -> str:
                   'conaffinity="0" group="1"/>')
     ws = task.workspace
     z_site = sc["surface_z"] - 0.005
+    ox, oy = sc["offset"]
     for rname, reg in task.regions.items():
         (cx, cy), (hx, hy) = reg.centre, reg.half
+        cx, cy = cx + ox, cy + oy
         world += (f'<site name="{ws}_{rname}" type="box" pos="{cx} {cy} {z_site}" size="{hx} {hy} 0.007" '
                   'rgba="0 0 1 0" group="4"/>')
     for inst, type_name, region_name in task.fixtures:
         reg = task.regions[region_name]
         yaw = 0.5 * (reg.yaw[0] + reg.yaw[1])
-        world += obj_lib.asset_body_xml(inst, type_name, (*reg.centre, sc["surface_z"]), yaw)
+        world += obj_lib.asset_body_xml(inst, type_name, (reg.centre[0] + ox, reg.centre[1] + oy, sc["surface_z"]),
+                                        yaw)
     # Movable objects are parked in a row far from the workspace; reset writes their real poses into qpos.
     for k, (inst, type_name) in enumerate(task.objects):
         world += obj_lib.asset_body_xml(inst, type_name, (2.0 + 0.3 * k, 2.0, sc["surface_z"] + 0.01), 0.0)

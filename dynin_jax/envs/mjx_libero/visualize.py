@@ -24,7 +24,8 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(im)
 
 
-def contact_sheet(suites=("libero_spatial", "libero_object"), size: int = 160, cols: int = 5) -> np.ndarray:
+def contact_sheet(suites=("libero_spatial", "libero_object", "libero_goal", "libero_10"), size: int = 160,
+                  cols: int = 5) -> np.ndarray:
     """uint8 image: agentview of init state 0 of every task, labelled '<suite> <index>'."""
     import jax
 
