@@ -1,5 +1,5 @@
-"""Variant strings of config files (`configs/x.py:tiny,segment=2`). Imports no JAX: config files are
-loaded before train.py sets the GPU XLA flags."""
+"""Variant strings of config files (`configs/x.py:tiny,segment=2`) and small config/process helpers.
+Imports no JAX: config files are loaded before train.py sets the GPU XLA flags."""
 
 from __future__ import annotations
 
@@ -14,3 +14,40 @@ def parse_variants(arg: str, known: set[str]) -> dict:
     if unknown:
         raise ValueError(f"unknown config variant(s) {sorted(unknown)}; expected {sorted(known)}")
     return out
+
+
+def plain(x):
+    """Mappings -> dicts with str keys, lists/tuples -> lists, recursively (JSON/ml_collections-safe)."""
+    from collections.abc import Mapping
+    if isinstance(x, Mapping):
+        return {str(k): plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [plain(v) for v in x]
+    return x
+
+
+# child processes that simulate on the CPU: keep them off an accelerator the parent may hold
+CPU_WORKER_ENV = {"JAX_PLATFORMS": "cpu", "XLA_PYTHON_CLIENT_PREALLOCATE": "false", "CUDA_VISIBLE_DEVICES": ""}
+
+
+class temporary_environ:
+    """`with temporary_environ({'A': '1'}):` sets variables (e.g. for spawned children, whose
+    interpreter reads them before importing jax) and restores the previous values afterwards."""
+
+    def __init__(self, env: dict):
+        self.env = dict(env)
+
+    def __enter__(self):
+        import os
+        self.saved = {k: os.environ.get(k) for k in self.env}
+        os.environ.update(self.env)
+        return self
+
+    def __exit__(self, *exc):
+        import os
+        for k, v in self.saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        return False

@@ -1,5 +1,13 @@
-"""Evaluation: image metrics (PSNR, SSIM); rollout runners, tables and videos land here too."""
+"""Evaluation: image metrics (PSNR, SSIM) and the mjx_libero rollout harness (`run_evaluation`)."""
 
+from dynin_jax.eval.config import Condition, EvalConfig, Unit
 from dynin_jax.eval.image_metrics import psnr, psnr_jax, ssim, ssim_jax
 
-__all__ = ["psnr", "psnr_jax", "ssim", "ssim_jax"]
+
+def run_evaluation(cfg, **kw):
+    """See dynin_jax.eval.runner.run_evaluation (imported lazily: it pulls in the env stack)."""
+    from dynin_jax.eval.runner import run_evaluation as _run
+    return _run(cfg, **kw)
+
+
+__all__ = ["Condition", "EvalConfig", "Unit", "psnr", "psnr_jax", "run_evaluation", "ssim", "ssim_jax"]

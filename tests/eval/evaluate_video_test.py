@@ -1,0 +1,50 @@
+"""Videos: the first N successes and first N failures of each task (episode order, across waves), one mp4 each,
+holding the episode's frames from reset to its last step."""
+
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+from dynin_jax.eval import EvalConfig, run_evaluation
+from dynin_jax.eval.fakes import FakeEnvFactory, FakePolicy
+from dynin_jax.eval.video import select, write_mp4
+
+
+def test_select_first_n_of_each_kind():
+    outcomes = [(4, True), (0, False), (1, True), (2, True), (3, False), (5, False), (6, False)]
+    assert select(outcomes, 2) == [(0, False), (1, True), (2, True), (3, False)]
+    assert select(outcomes, 1, have_success=1) == [(0, False)]
+    assert select(outcomes, 0) == []
+    assert select([(1, True)], 3, have_failure=3) == [(1, True)]
+
+
+def test_write_mp4_rejects_bad_frames(tmp_path):
+    with pytest.raises(ValueError, match="uint8"):
+        write_mp4(str(tmp_path / "a.mp4"), np.zeros((3, 16, 16, 3), np.float32))
+
+
+def test_videos_follow_episode_order_across_waves(tmp_path):
+    import imageio.v2 as imageio
+    cfg = EvalConfig(out=str(tmp_path / "v"), policy="checkpoint", suites=("spatial",), tasks=(0, 1), episodes=8,
+                     num_envs=6, envs_per_task=3, videos=2, progress=False)
+    s = run_evaluation(cfg, env_factory=FakeEnvFactory(max_steps=9), policy=FakePolicy(horizon=2))
+    for r in s["per_task"]:
+        k = r["task"]
+        ok = [(i + 2 * k) % 3 != 0 for i in range(8)]
+        want_s = [i for i in range(8) if ok[i]][:2]
+        want_f = [i for i in range(8) if not ok[i]][:2]
+        want = sorted([f"videos/libero_spatial__{k}/ep{i:02d}_success.mp4" for i in want_s]
+                      + [f"videos/libero_spatial__{k}/ep{i:02d}_failure.mp4" for i in want_f])
+        assert r["videos"] == want
+        for v in want:
+            i = int(os.path.basename(v)[2:4])
+            steps = 2 + i % 4 if ok[i] else 9
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="os.fork")      # ffmpeg is fork+exec'd
+                frames = imageio.mimread(os.path.join(cfg.out, v))
+            assert len(frames) == steps + 1
+            assert frames[0].shape == (16, 16, 3)
+    leftovers = [f for _, _, fs in os.walk(tmp_path / "v" / "videos") for f in fs if "partial" in f]
+    assert leftovers == []
