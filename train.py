@@ -39,6 +39,12 @@ def main(argv):
         last = run_tokenizer(cfg_dict, _WORKDIR.value)
         print({k: v for k, v in last.items() if k in ("step", "loss", "l1", "psnr_batch") or k.startswith("eval/")})
         return
+    if cfg_dict.get("kind") == "rl":  # configs/rl_remask.py: PPO for the remasking controller
+        from dynin_jax.rl.train import run as run_rl
+        last = run_rl(cfg_dict, _WORKDIR.value, policy_checkpoint=_policy_for_rl(cfg_dict, _WORKDIR.value))
+        print({k: v for k, v in last.items() if k in ("step", "return", "success", "evals_per_chunk", "approx_kl",
+                                                      "clip_frac")})
+        return
     from dynin_jax.train import config as config_lib
     from dynin_jax.train.loop import run
     cfg = config_lib.from_dict(cfg_dict)
@@ -49,6 +55,25 @@ def main(argv):
                  jax.device_count(), jax.process_count())
     last = run(cfg, _WORKDIR.value)
     print({k: v for k, v in last.items() if k.endswith("/loss") or k == "step"})
+
+
+def _policy_for_rl(cfg_dict, workdir):
+    """policy.checkpoint, or (empty) a policy trained on the fly from policy.train into workdir/policy."""
+    policy = cfg_dict.get("policy") or {}
+    if policy.get("checkpoint"):
+        return policy["checkpoint"]
+    if not policy.get("train"):
+        raise ValueError("rl config: policy.checkpoint is empty and policy.train gives no policy to train; "
+                         "pass --config configs/rl_remask.py:policy=CKPT_DIR")
+    from dynin_jax.train import config as config_lib
+    from dynin_jax.train.loop import run
+    train_cfg = config_lib.from_dict(policy["train"])
+    policy_dir = os.path.join(workdir, "policy")
+    ckpt_dir = os.path.join(policy_dir, "checkpoints")
+    if not os.path.isdir(os.path.join(ckpt_dir, str(train_cfg.run.max_steps))):
+        logging.info("training the frozen policy of the RL run on the fly in %s", policy_dir)
+        run(train_cfg, policy_dir)
+    return ckpt_dir
 
 
 if __name__ == "__main__":

@@ -12,6 +12,10 @@ Each query is one jitted decode program (`decode.make_decoder`); the host only s
 
     composer = Composer(model_backbone(graphdef), space, layout_cfg, num_bins=32)
     out = composer(params, QueryInputs(image=ids, instruction=instr_ids), jax.random.key(0))
+
+With the learned remasking schedule (DecodeSettings.preset('controller')) pass `controller=` (the
+commitment rule, `decode.ActionController`) and `controller_params=`; the parameters reach the jitted
+programs as arguments, so new ones (PPO updates) reuse the compiled decoders.
 """
 
 from __future__ import annotations
@@ -19,13 +23,13 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dynin_jax.inference.decode import Backbone, DecodeSettings, Decoder, SpanOutput, make_decoder
+from dynin_jax.inference.decode import ActionController, Backbone, DecodeSettings, Decoder, SpanOutput, make_decoder
 from dynin_jax.inference.layouts import DecodeLayout, build_query, joint_layout, single_layout
 from dynin_jax.inference.rerank import RerankResult, RerankSettings, make_reranker
 from dynin_jax.objectives import LayoutConfig
@@ -84,7 +88,8 @@ class QueryInputs:
 class ComposeOutput(NamedTuple):
     """action_tokens int32[B, T_a] global ids of the executed chunk; action: SpanOutput of the Policy
     (or joint) decode; goal_image / next_image int32[B, n] or None; rerank: RerankResult or None;
-    evals: {query name: int32[B]} backbone evaluations per query; ms: {query name: wall ms}."""
+    evals: {query name: int32[B]} backbone evaluations per query; ms: {query name: wall ms};
+    trace: the controller's per-step records of the Policy query (`DecodeResult.trace`) or None."""
 
     action_tokens: np.ndarray
     action: SpanOutput
@@ -93,6 +98,7 @@ class ComposeOutput(NamedTuple):
     rerank: RerankResult | None
     evals: dict
     ms: dict
+    trace: Any = None
 
 
 class Composer:
@@ -100,13 +106,18 @@ class Composer:
 
     def __init__(self, backbone: Backbone, space: TokenSpace, layout_cfg: LayoutConfig, *, num_bins: int,
                  composition: str = DEFAULT_COMPOSITION, decode: DecodeSettings | None = None,
-                 rerank: RerankSettings | None = None):
+                 rerank: RerankSettings | None = None, controller: ActionController | None = None,
+                 controller_params: Any = None):
         self.spec = composition_spec(composition)
         self.composition = composition
         self.backbone, self.space, self.num_bins = backbone, space, num_bins
         self.layout_cfg = layout_cfg
         self.settings = decode or DecodeSettings()
         self.rerank_settings = rerank or RerankSettings()
+        self.controller, self.controller_params = controller, controller_params
+        if self.settings.action.kind == "controller" and controller is None:
+            raise ValueError("DecodeSettings.action.kind='controller' needs Composer(..., controller=...) "
+                             "(Policy.load(..., controller=CKPT_DIR))")
         self._decoders: dict[str, Decoder] = {}
         self._rerankers: dict[tuple, object] = {}
 
@@ -114,7 +125,8 @@ class Composer:
         """Another composition / reranking setting over the same compiled decoders."""
         other = Composer(self.backbone, self.space, self.layout_cfg, num_bins=self.num_bins,
                          composition=composition or self.composition, decode=self.settings,
-                         rerank=rerank or self.rerank_settings)
+                         rerank=rerank or self.rerank_settings, controller=self.controller,
+                         controller_params=self.controller_params)
         other._decoders = self._decoders
         other._rerankers = self._rerankers
         return other
@@ -135,7 +147,7 @@ class Composer:
     def decoder(self, name: str) -> Decoder:
         if name not in self._decoders:
             self._decoders[name] = make_decoder(self.backbone, self.layout(name), self.space, self.settings,
-                                                num_bins=self.num_bins)
+                                                num_bins=self.num_bins, controller=self.controller)
         return self._decoders[name]
 
     @property
@@ -170,7 +182,8 @@ class Composer:
         dec = self.decoder(name)
         tokens = build_query(dec.layout, parts, self.space, batch)
         t0 = time.perf_counter()
-        result = jax.block_until_ready(dec(params, tokens, key))
+        cparams = self.controller_params if dec.uses_controller else None
+        result = jax.block_until_ready(dec(params, tokens, key, cparams))
         ms[name] = (time.perf_counter() - t0) * 1e3
         evals[name] = np.asarray(result.evals)
         return result
@@ -206,7 +219,7 @@ class Composer:
             if not self.spec.goal:
                 next_image = reference
         return ComposeOutput(action_tokens, action, None if goal is None else np.asarray(goal), next_image,
-                             rr, evals, ms)
+                             rr, evals, ms, r.trace)
 
     def _rerank(self, params, inputs, action: SpanOutput, goal, key, evals, ms):
         """-> (RerankResult, the reference span y int32[B, n])."""

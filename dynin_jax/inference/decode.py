@@ -10,6 +10,9 @@ commits tokens by the span's schedule:
                         block_len 1, 7 or 35 over the time-major chunk, left to right
     vision  'cosine'    MaskGIT cosine schedule over `steps` steps
     text    'threshold' (or 'base') like actions
+    action  'controller' a learned count-and-position remasking controller (paper §4.3.3, SPEC §8;
+                        `dynin_jax.rl.controller`): `make_decoder(..., controller=...)` and the
+                        controller's parameters as a runtime argument of the program
 
 The loop is a `lax.while_loop` that runs until no target is masked (step cap: the worst case of the
 schedules), with no host round trip per step.
@@ -25,13 +28,14 @@ Typical use:
     decode = make_decoder(model_backbone(graphdef), layout, space, DecodeSettings.preset("bl7"),
                           num_bins=32)
     result = decode(params, tokens, jax.random.key(0))      # tokens: int32[B, L] with [MASK] targets
+    result = decode(params, tokens, key, controller_params)  # schedule 'controller'
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +47,7 @@ from dynin_jax.inference.layouts import DecodeLayout
 from dynin_jax.objectives.layouts import Span
 from dynin_jax.tokens import Modality, TokenSpace
 
-SCHEDULE_KINDS = ("base", "threshold", "cosine")
+SCHEDULE_KINDS = ("base", "threshold", "cosine", "controller")
 CACHE_MODES = ("none", "prefix")
 
 
@@ -56,7 +60,8 @@ def _closest(name, options) -> str:
 class SpanSchedule:
     """How one kind of target span is committed.
 
-    kind: 'base' | 'threshold' | 'cosine'. tokens_per_step: base. tau: threshold (in (0, 1]).
+    kind: 'base' | 'threshold' | 'cosine' | 'controller' (actions only: a learned remasking
+    controller decides each step; see `ActionController`). tokens_per_step: base. tau: threshold (in (0, 1]).
     block_len: base / threshold block length (0 = the whole span). steps: cosine.
     temperature: 0 = argmax, else Gumbel-max sampling from softmax(logits / temperature); the
     confidence is always the untempered probability of the chosen token (LLaDA). For cosine spans
@@ -90,6 +95,7 @@ ACTION_PRESETS = {
     "bl1": SpanSchedule("threshold", tau=0.9, block_len=1),
     "bl7": SpanSchedule("threshold", tau=0.9, block_len=7),
     "bl35": SpanSchedule("threshold", tau=0.9, block_len=35),
+    "controller": SpanSchedule("controller"),
 }
 
 
@@ -118,11 +124,15 @@ class DecodeSettings:
         if self.vision.kind != "cosine":
             raise ValueError(f"DecodeSettings.vision.kind={self.vision.kind!r}: vision spans use 'cosine'")
         if self.action.kind == "cosine":
-            raise ValueError("DecodeSettings.action.kind='cosine': action spans use 'base' or 'threshold'")
+            raise ValueError("DecodeSettings.action.kind='cosine': action spans use 'base', 'threshold' "
+                             "or 'controller'")
+        if self.text.kind == "controller":
+            raise ValueError("DecodeSettings.text.kind='controller': the remasking controller decodes action spans")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "DecodeSettings":
-        """'base' (1 token per step), 'bl1', 'bl7', 'bl35' (threshold 0.9 with that block length)."""
+        """'base' (1 token per step), 'bl1', 'bl7', 'bl35' (threshold 0.9 with that block length),
+        'controller' (the learned remasking controller; needs `make_decoder(..., controller=)`)."""
         if name not in ACTION_PRESETS:
             raise ValueError(f"unknown decode preset {name!r}; expected one of {sorted(ACTION_PRESETS)}"
                              f"{_closest(name, ACTION_PRESETS)}")
@@ -168,6 +178,22 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None) -> Ba
             graphdef, p, t, c, positions=pos, attention_impl=context_attention_impl)[0])
 
 
+class ActionController(Protocol):
+    """The commitment rule of schedule 'controller' (implemented by `dynin_jax.rl.controller`).
+
+    __call__(controller_params, hidden f32[B, T, D], probs f32[B, T, V], masked bool[B, T], step int32[],
+             key) -> (commit bool[B, T], record)
+    hidden: the backbone's final hidden states at the action positions; probs: the restricted
+    categorical distributions of this step; step: 0-based evaluation index. `record` is a pytree of
+    per-row arrays [B, ...]; when `trace` is true the decoder keeps one per step in
+    `DecodeResult.trace` (leaves [max_steps, B, ...], zeros where the step did not run).
+    """
+
+    trace: bool
+
+    def __call__(self, controller_params, hidden, probs, masked, step, key): ...
+
+
 class SpanOutput(NamedTuple):
     """tokens int32[B, T] (global ids); confidence f32[B, T] (probability of the committed token when
     it was committed); commit_step int32[B, T] (0-based evaluation index); probs f32[B, T, V]: the
@@ -183,12 +209,14 @@ class SpanOutput(NamedTuple):
 class DecodeResult(NamedTuple):
     """tokens int32[B, L] (decoded sequence); spans {target name: SpanOutput}; evals int32[B]
     (backbone evaluations until the row's targets were all committed); loop_evals int32[] (what
-    the batched program ran: the max over rows)."""
+    the batched program ran: the max over rows); trace: the controller's per-step records (schedule
+    'controller' with `controller.trace`), else None."""
 
     tokens: jax.Array
     spans: dict
     evals: jax.Array
     loop_evals: jax.Array
+    trace: Any = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,6 +272,8 @@ def _sample(logits, key, temperature: float):
 
 def _commit(plan: _SpanPlan, conf, masked, step, key):
     sch = plan.schedule
+    if sch.kind == "controller":
+        raise AssertionError("controller spans are committed in make_decoder")
     if sch.kind == "threshold":
         return schedules.threshold_commit(conf, masked, tau=sch.tau, block_len=sch.block_len)
     if sch.kind == "base":
@@ -265,13 +295,20 @@ def _action_block_of(plans, masked_all):
 
 
 def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, settings: DecodeSettings, *,
-                 num_bins: int) -> "Decoder":
-    """The jitted decode program of one layout: (params, tokens int32[B, L], key) -> DecodeResult.
+                 num_bins: int, controller: ActionController | None = None) -> "Decoder":
+    """The jitted decode program of one layout: (params, tokens int32[B, L], key[, controller_params])
+    -> DecodeResult.
 
     tokens hold the visible context and [MASK] (or already fixed ids) in the target spans; positions
-    of a target span that are not [MASK] are kept as they are.
+    of a target span that are not [MASK] are kept as they are. controller: the commitment rule of
+    action spans under schedule 'controller' (its parameters are an argument of every call).
     """
     plans = _plans(layout, space, settings, num_bins)
+    uses_controller = any(p.schedule.kind == "controller" for p in plans)
+    if uses_controller and controller is None:
+        raise ValueError(f"layout {layout.name}: DecodeSettings.action.kind='controller' needs "
+                         "make_decoder(..., controller=...) (a dynin_jax.rl.controller schedule)")
+    tracing = uses_controller and bool(getattr(controller, "trace", False))
     tgt_idx = layout.target_positions()
     n_tgt = int(tgt_idx.size)
     cap = max_steps(layout, settings)
@@ -295,9 +332,11 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
         hidden = backbone.forward_context(params, tokens[:, act_idx], act_idx, cache)
         return hidden[:, tgt_in_act]
 
-    def commit_step(params, state, hidden_t):
-        """Logits -> sample -> commit for every span; returns the new state (without the cache)."""
+    def commit_step(params, state, hidden_t, cparams=None):
+        """Logits -> sample -> commit for every span; returns the new state (without the cache) and
+        the controller's record of this step (None without a controller span)."""
         step, tokens, masked, conf_out, step_out, probs_out, evals, key = state
+        record = None
         key, *span_keys = jax.random.split(key, 1 + 2 * len(plans))
         any_before = jnp.any(masked, axis=-1)
         new_tok_t = tokens[:, tgt_idx]
@@ -310,7 +349,11 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
                 logits = logits.at[..., space.mask_id - lo].set(-jnp.inf)
             ids, conf, probs = _sample(logits, span_keys[2 * i], p.schedule.temperature)
             m = masked[:, sl]
-            commit = _commit(p, conf, m, step, span_keys[2 * i + 1]) & m
+            if p.schedule.kind == "controller":
+                commit, record = controller(cparams, hidden_t[:, sl], probs, m, step, span_keys[2 * i + 1])
+                commit = commit & m
+            else:
+                commit = _commit(p, conf, m, step, span_keys[2 * i + 1]) & m
             new_tok_t = new_tok_t.at[:, sl].set(jnp.where(commit, ids + lo, new_tok_t[:, sl]))
             new_masked.append(m & ~commit)
             new_conf.append(jnp.where(commit, conf, conf_out[:, sl]))
@@ -323,9 +366,14 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
         evals = jnp.where(any_before, step + 1, evals)
         tokens = tokens.at[:, tgt_idx].set(new_tok_t)
         return (step + 1, tokens, masked, jnp.concatenate(new_conf, axis=1),
-                jnp.concatenate(new_step, axis=1), tuple(new_probs), evals, key)
+                jnp.concatenate(new_step, axis=1), tuple(new_probs), evals, key), record
 
-    def decode(params, tokens, key):
+    def write_trace(buf, record, step):
+        if not tracing:
+            return buf
+        return jax.tree.map(lambda b, r: b.at[step].set(r.astype(b.dtype)), buf, record)
+
+    def decode(params, tokens, key, cparams=None):
         tokens = tokens.astype(jnp.int32)
         b = tokens.shape[0]
         masked = tokens[:, tgt_idx] == space.mask_id
@@ -338,7 +386,11 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
             hidden_t, cache = full_hidden_and_cache(params, tokens)
         else:
             hidden_t, cache = full_hidden(params, tokens), None
-        state = commit_step(params, state, hidden_t)
+        state, record = commit_step(params, state, hidden_t, cparams)
+        trace = ()
+        if tracing:  # one record per step; zeros where a step did not run
+            trace = jax.tree.map(lambda r: jnp.zeros((cap,) + r.shape, r.dtype), record)
+            trace = write_trace(trace, record, 0)
 
         def cond(carry):
             st = carry[0]
@@ -346,43 +398,49 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
 
         def body(carry):
             # without refresh the cache is a loop invariant closed over, not carried
-            st, refresh_state = carry
+            st, refresh_state, buf = carry
             if not use_cache:
-                return commit_step(params, st, full_hidden(params, st[1])), refresh_state
-            if not settings.refresh_blocks:
-                return commit_step(params, st, cached_hidden(params, st[1], cache)), refresh_state
-            cur, cache_block = refresh_state
-            block = _action_block_of(plans, st[2])
-            hidden_t, cur = jax.lax.cond(
-                jnp.any(block != cache_block), lambda c: full_hidden_and_cache(params, st[1]),
-                lambda c: (cached_hidden(params, st[1], c), c), cur)
-            return commit_step(params, st, hidden_t), (cur, block)
+                hidden_t = full_hidden(params, st[1])
+            elif not settings.refresh_blocks:
+                hidden_t = cached_hidden(params, st[1], cache)
+            else:
+                cur, cache_block = refresh_state
+                block = _action_block_of(plans, st[2])
+                hidden_t, cur = jax.lax.cond(
+                    jnp.any(block != cache_block), lambda c: full_hidden_and_cache(params, st[1]),
+                    lambda c: (cached_hidden(params, st[1], c), c), cur)
+                refresh_state = (cur, block)
+            new_st, rec = commit_step(params, st, hidden_t, cparams)
+            return new_st, refresh_state, write_trace(buf, rec, st[0])
 
         refresh_state = (cache, _action_block_of(plans, masked)) if use_cache and settings.refresh_blocks else ()
-        state, _ = jax.lax.while_loop(cond, body, (state, refresh_state))
+        state, _, trace = jax.lax.while_loop(cond, body, (state, refresh_state, trace))
         step, tokens, masked, conf_out, step_out, probs_out, evals, _ = state
         spans = {}
         for i, p in enumerate(plans):
             sl = slice(p.offset, p.offset + p.span.length)
             spans[p.span.name] = SpanOutput(tokens[:, p.span.slice], conf_out[:, sl], step_out[:, sl],
                                             probs_out[i] if p.keep_probs else None)
-        return DecodeResult(tokens, spans, evals, step)
+        return DecodeResult(tokens, spans, evals, step, trace if tracing else None)
 
-    return Decoder(jax.jit(decode), layout, settings, cap)
+    return Decoder(jax.jit(decode), layout, settings, cap, uses_controller)
 
 
 @dataclasses.dataclass(frozen=True)
 class Decoder:
-    """A compiled decode program: `decoder(params, tokens, key) -> DecodeResult`."""
+    """A compiled decode program: `decoder(params, tokens, key[, controller_params]) -> DecodeResult`."""
 
-    fn: Callable[[Any, jax.Array, jax.Array], DecodeResult]
+    fn: Callable[..., DecodeResult]
     layout: DecodeLayout
     settings: DecodeSettings
     max_steps: int
+    uses_controller: bool = False
 
-    def __call__(self, params, tokens, key) -> DecodeResult:
+    def __call__(self, params, tokens, key, controller_params=None) -> DecodeResult:
         tokens = jnp.asarray(tokens)
         if tokens.ndim != 2 or tokens.shape[1] != self.layout.length:
             raise ValueError(f"decode[{self.layout.name}]: tokens must be int32[B, {self.layout.length}], "
                              f"got shape {tuple(tokens.shape)}")
-        return self.fn(params, tokens, key)
+        if self.uses_controller and controller_params is None:
+            raise ValueError(f"decode[{self.layout.name}]: schedule 'controller' needs controller_params")
+        return self.fn(params, tokens, key, controller_params if self.uses_controller else None)

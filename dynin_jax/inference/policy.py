@@ -11,12 +11,18 @@ looked up by the config's `data.vision_tokenizer` name in `VISION_TOKENIZERS` (r
 first observation (eq. goal_prediction conditions on x^V_0) unless `goal_refresh='query'`;
 `reset(envs)` forgets it. `RecedingHorizon` executes `execute_steps` actions of each chunk before
 replanning.
+
+The learned remasking schedule (paper §4.3.3): `Policy.load(ckpt, controller="runs/rl/checkpoints")`
+loads a controller trained by `configs/rl_remask.py` (decode defaults to
+`DecodeSettings.preset('controller')`); greedy decisions at inference, evaluations per chunk in
+`last_metrics` as for the other schedules.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import os
 import time
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
@@ -55,11 +61,16 @@ def register_vision_tokenizer(name: str, factory: Callable[[Any, TokenSpace], Vi
 
 
 def make_vision_tokenizer(name: str, train_cfg, space: TokenSpace) -> VisionTokenizer:
+    """A registered name, or a trained tokenizer checkpoint directory (`data.vision_tokenizer=PATH`)."""
+    if name not in VISION_TOKENIZERS and os.path.isdir(name):
+        from dynin_jax.tokenizers.vision.checkpoint_io import CheckpointVisionTokenizer
+        return CheckpointVisionTokenizer(name, space)
     if name not in VISION_TOKENIZERS:
         close = difflib.get_close_matches(name, list(VISION_TOKENIZERS), n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
         raise ValueError(f"data.vision_tokenizer={name!r} has no registered tokenizer (known: "
-                         f"{sorted(VISION_TOKENIZERS)}){hint}; add one with register_vision_tokenizer")
+                         f"{sorted(VISION_TOKENIZERS)}){hint} and is not a tokenizer checkpoint directory; "
+                         f"add one with register_vision_tokenizer")
     return VISION_TOKENIZERS[name](train_cfg, space)
 
 
@@ -85,7 +96,7 @@ class Policy:
                  composition: str = DEFAULT_COMPOSITION, decode: DecodeSettings | None = None,
                  rerank: RerankSettings | None = None, execution: ExecutionSettings | None = None,
                  seed: int = 0, backbone: Backbone | None = None,
-                 vision_tokenizer: VisionTokenizer | None = None, text_tokenizer=None):
+                 vision_tokenizer: VisionTokenizer | None = None, text_tokenizer=None, controller=None):
         self.params, self.graphdef, self.space, self.cfg = params, graphdef, space, train_cfg
         self.layout_cfg = train_cfg.layout
         self.num_bins = int(train_cfg.tokens.num_bins)
@@ -99,8 +110,13 @@ class Policy:
         if self.execution.execute_steps > self.horizon:
             raise ValueError(f"ExecutionSettings.execute_steps={self.execution.execute_steps} > action horizon "
                              f"{self.horizon}")
+        self.controller = controller = _resolve_controller(controller, decode, train_cfg)
+        if controller is not None and decode is None:
+            decode = DecodeSettings.preset("controller")
         self.composer = Composer(backbone or model_backbone(graphdef), space, self.layout_cfg,
-                                 num_bins=self.num_bins, composition=composition, decode=decode, rerank=rerank)
+                                 num_bins=self.num_bins, composition=composition, decode=decode, rerank=rerank,
+                                 controller=None if controller is None else controller.schedule,
+                                 controller_params=None if controller is None else controller.params)
         self.vision = vision_tokenizer or make_vision_tokenizer(train_cfg.data.vision_tokenizer, train_cfg, space)
         self.text = text_tokenizer or load_text_tokenizer(train_cfg.data.text_tokenizer, space)
         self._key = jax.random.key(seed)
@@ -117,7 +133,8 @@ class Policy:
 
         source: which entry of the checkpoint's per-source action statistics to use (needed when it
         holds several). Other keyword arguments go to `Policy(...)` (composition, decode, rerank,
-        execution, seed).
+        execution, seed, controller: a remasking-controller checkpoint directory or a
+        `dynin_jax.rl.controller.Controller`).
         """
         from dynin_jax.train import config as config_lib
         from dynin_jax.train.checkpoint import Checkpointer, resolve_weights_path
@@ -143,6 +160,13 @@ class Policy:
         finally:
             ckpt.close()
         return cls(params, graphdef, space, train_cfg, stats, **kw)
+
+    def set_controller_params(self, params) -> None:
+        """New controller parameters (e.g. after a PPO update); the compiled decoders are reused."""
+        if self.controller is None:
+            raise ValueError("this Policy has no remasking controller (Policy.load(..., controller=CKPT_DIR))")
+        self.controller = dataclasses.replace(self.controller, params=params)
+        self.composer.controller_params = params
 
     # ---- observation tokenization --------------------------------------------------------------
     def encode_images(self, images) -> np.ndarray:
@@ -272,6 +296,26 @@ class RecedingHorizon:
         a = self._chunk[:, self._i]
         self._i += 1
         return a
+
+
+def _resolve_controller(controller, decode: DecodeSettings | None, train_cfg):
+    """None | checkpoint path | Controller -> Controller (checked against the decode settings and layout)."""
+    if controller is None:
+        if decode is not None and decode.action.kind == "controller":
+            raise ValueError("DecodeSettings.action.kind='controller' needs Policy.load(..., controller=CKPT_DIR)")
+        return None
+    if isinstance(controller, (str, os.PathLike)):
+        # rl builds on inference; imported here so that only controller users need it
+        from dynin_jax.rl.controller import load_controller
+        controller = load_controller(os.fspath(controller))
+    if decode is not None and decode.action.kind != "controller":
+        raise ValueError(f"Policy(controller=...) needs DecodeSettings.action.kind='controller', got "
+                         f"{decode.action.kind!r} (use DecodeSettings.preset('controller'))")
+    action_len = int(train_cfg.layout.action_len)
+    if controller.config.action_len != action_len:
+        raise ValueError(f"controller was trained for action_len={controller.config.action_len}, the policy "
+                         f"layout has layout.action_len={action_len}")
+    return controller
 
 
 def _pick_stats(all_stats: Mapping[str, Any], source: str | None, where: str) -> ActionStats:

@@ -89,7 +89,7 @@ def cosine_commit(conf, masked, step, remaining_table):
 def worst_case_steps(kind: str, length: int, *, block_len: int = 0, tokens_per_step: int = 1,
                      steps: int = 1) -> int:
     """Most evaluations a span can take under a schedule (the decode loop's step cap)."""
-    if kind == "threshold":
+    if kind in ("threshold", "controller"):  # each step commits at least one position
         return length
     if kind == "base":
         blocks = block_ids(length, block_len)
@@ -97,4 +97,4 @@ def worst_case_steps(kind: str, length: int, *, block_len: int = 0, tokens_per_s
         return int(sum(math.ceil(int(n) / tokens_per_step) for n in sizes))
     if kind == "cosine":
         return steps
-    raise ValueError(f"unknown schedule kind {kind!r}; expected 'base', 'threshold' or 'cosine'")
+    raise ValueError(f"unknown schedule kind {kind!r}; expected 'base', 'threshold', 'cosine' or 'controller'")

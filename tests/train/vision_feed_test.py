@@ -46,3 +46,22 @@ def test_missing_tokenizer_path_is_a_clear_error():
     cfg = config_lib.from_dict(d)
     with pytest.raises(FileNotFoundError, match="data.vision_tokenizer='/nonexistent/tok'"):
         build_feed(cfg, make_layouts(cfg.layout))
+
+
+def test_policy_resolves_the_same_tokenizer_path_as_training(tokenizer_dir):
+    # evaluate.py --checkpoint on a run trained with data.vision_tokenizer=PATH: the policy must
+    # tokenize images exactly as the training feed did
+    from dynin_jax.inference.policy import make_vision_tokenizer
+    from dynin_jax.train.data_feed import vision_encoder
+    d = load_stage1("tiny")
+    d["data"].update(num_episodes=2, vision_tokenizer=tokenizer_dir)
+    cfg = config_lib.from_dict(d)
+    space = cfg.token_space()
+    train_encode, n = vision_encoder(cfg, space)
+    vis = make_vision_tokenizer(tokenizer_dir, cfg, space)
+    images = np.random.default_rng(0).integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
+    assert vis.num_tokens(32, 32) == n == 16
+    np.testing.assert_array_equal(vis.encode(images), train_encode(images))
+    assert vis.decode(vis.encode(images)).shape == images.shape
+    with pytest.raises(ValueError, match="not a tokenizer checkpoint directory"):
+        make_vision_tokenizer("/nonexistent/tok", cfg, space)

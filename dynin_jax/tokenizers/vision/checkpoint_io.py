@@ -147,3 +147,21 @@ def load_tokenizer(checkpoint_dir: str, *, space: TokenSpace | None = None, dtyp
             "num_tokens": cfg.num_tokens, "step": int(meta.get("step", 0)), "meta": meta,
             "params": params, "tokenizer": tok}
     return encode_fn, decode_fn, info
+
+
+class CheckpointVisionTokenizer:
+    """A trained tokenizer checkpoint directory as the policy's vision tokenizer (+ decode):
+    `num_tokens(h, w)`, `encode(uint8[N, H, W, 3]) -> int32[N, n]`, `decode(ids, h, w) -> uint8[N, H, W, 3]`."""
+
+    def __init__(self, path: str, space: TokenSpace | None = None, **load_kw):
+        self.path = path
+        self._encode, self._decode, self.info = load_tokenizer(path, space=space, **load_kw)
+
+    def num_tokens(self, height: int, width: int) -> int:
+        return int(self.info["num_tokens"](height, width))
+
+    def encode(self, images) -> np.ndarray:
+        return self._encode(images)
+
+    def decode(self, tokens, height: int | None = None, width: int | None = None) -> np.ndarray:
+        return self._decode(tokens)
