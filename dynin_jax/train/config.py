@@ -17,6 +17,7 @@ import dataclasses
 import difflib
 from typing import Any, Mapping
 
+from dynin_jax.config_variants import plain
 from dynin_jax.model.config import ModelConfig
 from dynin_jax.objectives.layouts import LayoutConfig, Objective
 from dynin_jax.tokens import TokenSpace
@@ -48,8 +49,13 @@ class ObjectivesSection:
     requests_per_step: int = 4
     bin_mae_beta: float = 0.2
     mask_eps: float = 1e-3
+    # fraction of PO examples whose goal span (layout.po_goal) is hidden from attention, so one
+    # checkpoint serves both action-only and goal-guided decoding (0 = always visible)
+    po_goal_dropout: float = 0.0
 
     def __post_init__(self):
+        if not 0.0 <= self.po_goal_dropout < 1.0:
+            raise ValueError(f"objectives.po_goal_dropout={self.po_goal_dropout} must be in [0, 1)")
         for group in ("exposure", "lambdas"):
             for k, v in getattr(self, group).items():
                 Objective.parse(k)
@@ -93,6 +99,7 @@ class DataSection:
     episode_steps: int = 16
     text_tokenizer: str = "byte"    # "byte" | path to a local tokenizer.json
     vision_tokenizer: str = "color_grid"
+    vision_token_cache: str = ""    # optional data/token_cache.py table of precomputed frame tokens
     patch: int = 8
     action_horizon: int = 5
     action_dim: int = 7
@@ -121,6 +128,7 @@ class RunSection:
     keep: int = 3
     seed: int = 0
     init_weights_from: str = ""     # weights-only load (Stage-1 segment 2): fresh optimizer and schedule
+    time_limit_s: float = 0.0       # stop (after a save) once this invocation ran this long; 0 = no limit
     tensorboard: bool = True
     progress: bool = True
 
@@ -161,13 +169,7 @@ class TrainConfig:
                                   **dict(m.overrides))
 
     def to_dict(self) -> dict[str, Any]:
-        def conv(x):
-            if isinstance(x, Mapping):
-                return {str(k): conv(v) for k, v in x.items()}
-            if isinstance(x, (list, tuple)):
-                return [conv(v) for v in x]
-            return x
-        return {name: conv(dataclasses.asdict(getattr(self, name))) for name in _SECTIONS}
+        return {name: plain(dataclasses.asdict(getattr(self, name))) for name in _SECTIONS}
 
 
 def _section(name: str, cls, values: Mapping[str, Any]):

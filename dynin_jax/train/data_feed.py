@@ -79,6 +79,9 @@ def vision_encoder(cfg: TrainConfig, space: TokenSpace, cameras: int = 1):
                                     "MAGViT-v2 weights), or use 'color_grid'")
         encode, _, info = load_tokenizer(d.vision_tokenizer, space=space)
         per_image, what = info["num_tokens"](d.image_size, d.image_size), f"tokenizer {d.vision_tokenizer}"
+    if d.vision_token_cache:  # frames tokenized once in large batches; misses fall back to `encode`
+        from dynin_jax.data.token_cache import CachedEncoder
+        encode = CachedEncoder(d.vision_token_cache, fallback=encode)
     n_img = per_image * cameras
     if n_img != cfg.layout.image_tokens:
         raise ValueError(f"layout.image_tokens={cfg.layout.image_tokens} but data.image_size="
@@ -86,7 +89,48 @@ def vision_encoder(cfg: TrainConfig, space: TokenSpace, cameras: int = 1):
     return encode, n_img
 
 
+class GoalDropoutFeed:
+    """Hides the PO goal span from attention (attn_mask False) in a fraction `rate` of PO examples, drawn
+    from (seed, micro_step, request, process): the rest of the sequence then sees exactly what the
+    goal-free PO layout shows (the goal span is its suffix), so one checkpoint serves both. Everything
+    else is delegated to the wrapped feed."""
+
+    def __init__(self, feed, layout: LayoutSpec, rate: float, seed: int):
+        names = [s.name for s in layout.spans]
+        if "goal_image" not in names:
+            raise ValueError("objectives.po_goal_dropout > 0 needs layout.po_goal=True (a PO goal span)")
+        first = names.index("goal_image_soi")
+        if names[first:] != ["goal_image_soi", "goal_image", "goal_image_eoi"]:
+            raise ValueError("objectives.po_goal_dropout needs the goal span last in the PO layout (no sensor "
+                             f"spans after it); PO spans end with {names[first:]}")
+        self.feed, self.rate, self.seed = feed, float(rate), int(seed)
+        self.start = layout.spans[first].start
+
+    def batch(self, objective: Objective, micro_step: int, request: int) -> dict[str, np.ndarray]:
+        out = self.feed.batch(objective, micro_step, request)
+        if Objective.parse(objective) != Objective.PO:
+            return out
+        rng = np.random.default_rng([self.seed, 0x60A1, micro_step, request, jax.process_index()])
+        drop = rng.uniform(size=out["attn_mask"].shape[0]) < self.rate
+        if drop.any():
+            out = dict(out)
+            out["attn_mask"] = out["attn_mask"].copy()
+            out["attn_mask"][drop, self.start:] = False
+        return out
+
+    def __getattr__(self, name):
+        return getattr(self.feed, name)
+
+
 def build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchFeed:
+    feed = _build_feed(cfg, layouts)
+    rate = cfg.objectives.po_goal_dropout
+    if rate > 0 and Objective.PO in layouts:
+        feed = GoalDropoutFeed(feed, layouts[Objective.PO], rate, cfg.data.seed)
+    return feed
+
+
+def _build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchFeed:
     space = cfg.token_space()
     d = cfg.data
     if d.source == "mcap":

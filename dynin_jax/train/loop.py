@@ -223,7 +223,7 @@ def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
     last: dict[str, Any] = {}
     window = MetricsWindow({o: cfg.objectives.lambda_of(o) for o in Objective},
                            cfg.objectives.bin_mae_beta)
-    t0 = time.perf_counter()
+    t0 = t_start = time.perf_counter()
     try:
         while state.step < cfg.run.max_steps:
             state, step_metrics = trainer.train_step(state)
@@ -241,10 +241,15 @@ def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
                     bar.set_postfix({k.replace("/loss", ""): f"{v:.3f}" for k, v in metrics.items()
                                      if k.endswith("/loss")})
                 t0 = time.perf_counter()
-            if state.step % cfg.run.save_every == 0 or state.step == cfg.run.max_steps:
+            out_of_time = cfg.run.time_limit_s > 0 and time.perf_counter() - t_start >= cfg.run.time_limit_s
+            if state.step % cfg.run.save_every == 0 or state.step == cfg.run.max_steps or out_of_time:
                 trainer.save(state)
             if bar is not None:
                 bar.update(1)
+            if out_of_time:
+                log.info("run.time_limit_s=%s reached at step %d; rerun to continue", cfg.run.time_limit_s,
+                         state.step)
+                break
     finally:
         trainer.ckpt.close()
         writer.close()

@@ -1,0 +1,97 @@
+"""configs/libero_small.py: paper settings, variants and ablation hooks (structure only)."""
+
+import os
+
+import pytest
+
+from dynin_jax.recipes.libero import apply_overrides, load_config
+from dynin_jax.train import config as config_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+CFG = os.path.join(ROOT, "configs", "libero_small.py")
+
+
+def _cfg(variant=""):
+    return load_config(CFG + (f":{variant}" if variant else ""))
+
+
+def _train_config(cfg):
+    tc = dict(cfg["train"])
+    tc["data"] = {**tc["data"], "path": "/nonexistent", "vision_tokenizer": "color_grid"}
+    return config_lib.from_dict(tc)
+
+
+def test_full_default_has_the_paper_stage2_settings():
+    c = _cfg()
+    o = c["train"]["objectives"]
+    assert o["exposure"] == {"po": 0.65, "wm": 0.20, "tu": 0.05, "gp": 0.10}
+    assert o["lambdas"] == {"po": 1.0, "wm": 1.0, "tu": 1.0, "gp": 1.0}
+    assert o["bin_mae_beta"] == 0.0  # Stage 2: no expected-bin MAE auxiliary
+    assert c["train"]["tokens"]["num_bins"] == 32
+    assert c["train"]["layout"]["action_len"] == 35 == 5 * 7
+    assert c["train"]["model"]["preset"] == "small"
+    assert c["train"]["layout"]["po_goal"] and o["po_goal_dropout"] > 0
+    assert c["suites"] == "all" and c["tokenizer"]["kind"] == "lfq"
+    # 128 px with the x8 LFQ tokenizer gives the layout's 256 image tokens
+    t = c["tokenizer"]["config"]
+    assert (t["data"]["image_size"] // t["model"]["downsample"]) ** 2 == c["train"]["layout"]["image_tokens"]
+    assert t["data"]["image_size"] == c["train"]["data"]["image_size"] == c["collect"]["image_size"]
+    cfg = _train_config(c)
+    assert cfg.data.source == "mcap" and cfg.objectives.po_goal_dropout == o["po_goal_dropout"]
+    names = {(s["composition"], s["decode"]) for s in c["evaluate"]["settings"]}
+    assert names == {(a, d) for a in ("action_only", "goal_guided") for d in ("base", "bl7", "bl35")}
+    assert len({s["name"] for s in c["evaluate"]["settings"]}) == 6
+
+
+def test_tiny_variant_is_small_and_consistent():
+    c = _cfg("tiny")
+    cfg = _train_config(c)
+    assert cfg.model.preset == "tiny" and cfg.run.max_steps <= 20
+    assert c["collect"]["episodes_per_task"] <= 5 and c["collect"]["tasks"] == "0"
+    assert c["tokenizer"]["kind"] == "color_grid"
+    assert (c["train"]["data"]["image_size"] // c["tokenizer"]["patch"]) ** 2 == c["train"]["layout"]["image_tokens"]
+    lfq = _cfg("tiny,tokenizer=lfq")
+    t = lfq["tokenizer"]["config"]
+    assert lfq["tokenizer"]["kind"] == "lfq" and 2 ** t["model"]["bits"] <= 256  # tiny vision block
+    assert (t["data"]["image_size"] // t["model"]["downsample"]) ** 2 == lfq["train"]["layout"]["image_tokens"]
+
+
+def test_ablation_variants():
+    po = _cfg("ablation=po_only")
+    assert po["train"]["objectives"]["exposure"] == {"po": 1.0}
+    assert not po["train"]["layout"]["po_goal"] and po["train"]["objectives"]["po_goal_dropout"] == 0.0
+    assert {s["composition"] for s in po["evaluate"]["settings"]} == {"action_only"}
+    _train_config(po)  # still a valid train config
+    base = _cfg()
+    nc = _cfg("ablation=no_cache")
+    extra = [s for s in nc["evaluate"]["settings"] if s.get("cache") == "none"]
+    assert {s["composition"] for s in extra} == {"action_only", "goal_guided"}
+    assert all(s["decode"] == "bl7" for s in extra)
+    assert nc["train"] == base["train"]  # same checkpoint: the earlier stages are reused
+    tau = _cfg("ablation=tau_sweep")
+    taus = sorted(s["tau"] for s in tau["evaluate"]["settings"] if "tau" in s)
+    assert len(taus) >= 4 and 0.9 not in taus and min(taus) < 0.9 < max(taus)
+    names = [s["name"] for s in tau["evaluate"]["settings"]]
+    assert len(names) == len(set(names))
+    with pytest.raises(ValueError, match="ablation"):
+        _cfg("ablation=nope")
+
+
+def test_overrides_and_unknown_keys():
+    c = apply_overrides(_cfg("tiny"), ["train.optim.peak_lr=1e-4", "evaluate.episodes=3", "suites=spatial+object"])
+    assert c["train"]["optim"]["peak_lr"] == 1e-4 and c["evaluate"]["episodes"] == 3
+    assert c["suites"] == "spatial+object"
+    with pytest.raises(ValueError, match="unknown key"):
+        apply_overrides(c, ["train.optim.peak_lrr=1"])
+    with pytest.raises(ValueError, match="unknown config variant"):
+        _cfg("tiny,bogus=1")
+
+
+def test_quick_and_eval_episodes_variants():
+    q = _cfg("quick")
+    assert q["train"]["run"]["max_steps"] == q["train"]["optim"]["total_steps"] < _cfg()["train"]["run"]["max_steps"]
+    assert q["collect"]["episodes_per_task"] > q["collect"]["heldout_per_task"] >= 1
+    assert q["train"]["model"]["preset"] == "small"  # same model, smaller budget
+    assert _train_config(q).model_config().vocab_size >= 139520
+    e = _cfg("eval_episodes=7")
+    assert e["evaluate"]["episodes"] == 7 and all(s["episodes"] is None for s in e["evaluate"]["settings"])
