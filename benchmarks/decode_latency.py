@@ -96,11 +96,13 @@ def latency_run(args) -> None:
     space = TokenSpace.dynin_omni() if args.preset in ("1b", "8b") else TokenSpace.tiny()
     impl = args.attention or ("cudnn" if jax.default_backend() == "gpu" and args.dtype != "float32" else "xla")
     cfg = model_lib.ModelConfig.preset(args.preset, space.total, dtype=args.dtype, param_dtype=args.dtype,
-                                       attention_impl=impl, max_seq_len=max(4096, args.context + 64))
+                                       attention_impl=impl, max_seq_len=max(4096, args.context + 64),
+                                       scan_layers=not args.unroll_layers)
     lc = make_layout(args.context, args.chunk)
     layout = single_layout("po", lc, po_goal=True)
     emit(kind="setup", backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
-         preset=args.preset, dtype=args.dtype, attention=impl, context_attention=args.context_attention,
+         preset=args.preset, dtype=args.dtype, attention=impl, scan_layers=not args.unroll_layers,
+         xla_flags=os.environ.get("XLA_FLAGS", ""), context_attention=args.context_attention,
          seq_len=layout.length, context=layout.length - args.chunk, chunk=args.chunk, batch=args.batch,
          params=cfg.num_params(), jax=jax.__version__)
 
@@ -230,6 +232,9 @@ def main(argv=None):
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     p.add_argument("--context", type=int, default=256, help="visible tokens of the query (2048 in the paper)")
     p.add_argument("--chunk", type=int, default=35)
+    p.add_argument("--unroll-layers", action="store_true",
+                   help="python loop over layers instead of lax.scan (tests whether scan's per-layer weight "
+                        "slices are copied in the bandwidth-bound cached steps)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--num-bins", type=int, default=32)
     p.add_argument("--tau", type=float, default=0.9)

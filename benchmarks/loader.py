@@ -177,11 +177,14 @@ def tfdata_reference(rlds_dir, args):
           .batch(args.batch).with_options(opts))
     it = iter(ds)
     next(it)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(args.batches):
         next(it)
-    dt = time.perf_counter() - t0
-    emit(bench="tfdata_rlds_reference", samples_per_s=args.batches * args.batch / dt, threads=1)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n = args.batches * args.batch
+    # process_time counts every thread TF runs (its inter-op pool too), so this is per CPU-second used
+    emit(bench="tfdata_rlds_reference", samples_per_s=n / dt, samples_per_cpu_s=n / max(cpu, 1e-9), threads=1,
+         work="parse + 2x JPEG decode + resize + batch (no tokenization or serialization)", tf=tf.__version__)
 
 
 def main():
