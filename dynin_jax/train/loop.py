@@ -16,7 +16,6 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dynin_jax import model as model_lib
@@ -27,7 +26,7 @@ from dynin_jax.train.config import TrainConfig
 from dynin_jax.train.data_feed import BatchFeed, build_feed
 from dynin_jax.train.metrics import MetricsWriter
 from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer
-from dynin_jax.train.step import LossSettings, add_grads, make_apply_fn, make_grad_fn, zeros_like_tree
+from dynin_jax.train.step import LossSettings, add_grads, make_apply_fn, make_grad_fn
 
 log = logging.getLogger("dynin_jax.train")
 BATCH_KEYS = ("tokens", "attn_mask", "action_norm", "action_norm_valid")  # what the grad fns read

@@ -2,14 +2,14 @@
 offline metrics + mjx_libero rollouts -> docs/results.md; a second invocation skips every stage; a
 truncated demo shard is detected and only its task is collected again.
 
-Slow (several minutes on a loaded 2-core CPU): the fast structural tests are recipe_resume_test.py,
+About a minute with a warm compilation cache, three cold on a 2-core CPU: the one test that runs the whole
+recipe (issue 11 asks for it in the suite); the structural tests are recipe_resume_test.py,
 recipe_report_test.py and libero_config_test.py.
 """
 
 import json
 import os
 
-import pytest
 
 from dynin_jax.recipes import stages as st
 from dynin_jax.recipes.libero import STAGES, Recipe, load_config, run_recipe
@@ -18,16 +18,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 CFG = os.path.join(ROOT, "configs", "libero_small.py")
 
 
-@pytest.mark.slow
 def test_tiny_recipe_end_to_end_and_resume(tmp_path):
     cfg = load_config(CFG + ":tiny")
     root = str(tmp_path / "run")
     status = run_recipe(cfg, root)
-    import dynin_jax.eval as eval_pkg
-    have_eval = hasattr(eval_pkg, "run_evaluation") and hasattr(eval_pkg, "EvalConfig")
     expected = {s: "ran" for s in STAGES}
-    if not have_eval:  # rollouts need dynin_jax.eval.run_evaluation; the rest still runs
-        expected.update(evaluate="incomplete")
     assert status == expected
 
     # files of every stage
@@ -40,18 +35,17 @@ def test_tiny_recipe_end_to_end_and_resume(tmp_path):
     for m in off["action"].values():
         assert 0 <= m["acc_at_0.1"] <= 1 and m["mae"] >= 0 and 1 <= m["evals_per_chunk"] <= 35
     assert {"psnr", "ssim", "copy_current", "tokenizer_recon"} <= set(off["wm"]) and "psnr" in off["goal"]
-    if have_eval:
-        for s in cfg["evaluate"]["settings"]:
-            res = json.load(open(os.path.join(root, "evaluate", "rollouts", s["name"], "results.json")))
-            assert set(res["per_suite"]) and 0.0 <= res["macro_average"] <= 1.0
-            assert res["episodes"] == len(res["per_task"]) * cfg["evaluate"]["episodes"]
-        md = open(os.path.join(root, "docs", "results.md")).read()
-        assert "## LIBERO success (mjx_libero rollouts)" in md and "goal_guided | bl7" in md
-        assert os.path.exists(os.path.join(root, "docs", "training_curves.png"))
+    for s in cfg["evaluate"]["settings"]:
+        res = json.load(open(os.path.join(root, "evaluate", "rollouts", s["name"], "results.json")))
+        assert set(res["per_suite"]) and 0.0 <= res["macro_average"] <= 1.0
+        assert res["episodes"] == len(res["per_task"]) * cfg["evaluate"]["episodes"]
+    md = open(os.path.join(root, "docs", "results.md")).read()
+    assert "## LIBERO success (mjx_libero rollouts)" in md and "goal_guided | bl7" in md
+    assert os.path.exists(os.path.join(root, "docs", "training_curves.png"))
 
     # resume: everything skipped, no work
     again = run_recipe(cfg, root)
-    assert all(v == "skipped" for k, v in again.items() if expected[k] == "ran")
+    assert all(v == "skipped" for v in again.values())
 
     # a corrupted demo shard: the collect stage notices and rebuilds only that task
     shard = st.Unit(root, "collect/tasks/libero_spatial__0").marker()["outputs"]
