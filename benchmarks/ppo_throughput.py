@@ -51,7 +51,7 @@ def random_policy_checkpoint(directory: str, preset: str, image_size: int, patch
     spec = importlib.util.spec_from_file_location("_stage1", os.path.join(root, "configs", "stage1_oxe.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    d = mod.get_config(f"tiny,preset={preset}").to_dict()
+    d = mod.get_config(f"tiny,data=synthetic,preset={preset}").to_dict()
     d["layout"].update(instruction_len=128, image_tokens=(image_size // patch) ** 2)
     d["data"].update(image_size=image_size, patch=patch)
     cfg = config_lib.from_dict(d)

@@ -34,7 +34,7 @@ def _tiny_policy_train_config() -> dict:
     spec = importlib.util.spec_from_file_location("_stage1_oxe_for_rl", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    d = mod.get_config("tiny").to_dict()
+    d = mod.get_config("tiny,data=synthetic").to_dict()
     d["layout"]["instruction_len"] = 128   # LIBERO instructions are up to ~110 bytes
     d["objectives"].update(exposure={"po": 1.0}, requests_per_step=1)
     d["optim"].update(total_steps=20, warmup_steps=2, accum_steps=1)

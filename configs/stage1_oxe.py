@@ -1,10 +1,11 @@
 r"""Stage-1 continual pretraining of Dynin-Robotics on the OXE mixture (paper §4.2, SPEC §5).
 
-Run (tiny, CPU, generated trajectories, a few minutes):
+Run (tiny, CPU, ~2.5 min, through the OXE path: a generated 4-source RLDS set in real OXE formats is
+converted to MCAP shards under data/cache/tiny_oxe on first use and read by the Grain pipeline with
+balanced rotation):
   python train.py --config configs/stage1_oxe.py:tiny --workdir runs/tiny
-Run (tiny through the OXE path: a generated 4-source RLDS set is converted to MCAP shards under
-data/cache/tiny_oxe and read by the Grain pipeline with balanced rotation):
-  python train.py --config configs/stage1_oxe.py:tiny,data=mcap --workdir runs/tiny_oxe
+Run (tiny on in-memory generated trajectories, no shards; what most tests use):
+  python train.py --config configs/stage1_oxe.py:tiny,data=synthetic --workdir runs/tiny_mem
 
 Run (paper recipe, 8B, needs converted OXE MCAP shards and a multi-GPU mesh):
   python train.py --config configs/stage1_oxe.py --workdir runs/stage1_seg1
@@ -12,7 +13,7 @@ Run (paper recipe, 8B, needs converted OXE MCAP shards and a multi-GPU mesh):
       --config.run.init_weights_from=runs/stage1_seg1/checkpoints
 
 Variants (comma-separated `key=value` or names): `tiny`, `segment=1|2`, `preset=small|1b|8b`,
-`data=synthetic|mcap` (tiny only; default synthetic).
+`data=mcap|synthetic` (tiny only; default mcap).
 Shards for the full run: `python -m dynin_jax.data.convert --rlds DIR --source NAME --out data/cache/oxe_mcap`
 per source; the mixture is data/stage1_mixture.json (a stand-in; swap it in data.path/pipeline.json).
 Segment 1: 21.8k updates, equal loss weights. Segment 2: weights-only load, fresh optimizer and
@@ -62,11 +63,11 @@ def get_config(arg: str = ""):
                        weight_decay=0.01, accum_steps=2)
         c.data.update(source="synthetic", path="", num_episodes=256, image_size=32, episode_steps=16,
                       text_tokenizer="byte", vision_tokenizer="color_grid", patch=8, batch_size=8)
-        if args.get("data", "synthetic") == "mcap":
+        if args.get("data", "mcap") == "mcap":
             # same sizes, but generated RLDS (fractal, kuka, language_table, furniture_bench formats)
             # -> MCAP shards -> Grain pipeline; num_episodes > 0 asks for the generation
             c.data.update(source="mcap", path="data/cache/tiny_oxe")
-        elif args.get("data", "synthetic") != "synthetic":
+        elif args.get("data", "mcap") != "synthetic":
             raise ValueError(f"data={args['data']!r}; expected 'synthetic' or 'mcap'")
         c.mesh = dict(data=-1, fsdp=1, tensor=1)
         c.run.update(max_steps=150, log_every=10, save_every=50, keep=2)

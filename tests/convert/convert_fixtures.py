@@ -97,4 +97,4 @@ def load_stage1_tiny() -> dict:
     spec = importlib.util.spec_from_file_location("stage1_for_convert", os.path.join(ROOT, "configs", "stage1_oxe.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return mod.get_config("tiny").to_dict()
+    return mod.get_config("tiny,data=synthetic").to_dict()

@@ -99,8 +99,9 @@ def test_trainer_feed_over_mcap(shards, tmp_path):
     from dynin_jax.train import config as config_lib
     from dynin_jax.train.data_feed import ShardBatchFeed, build_feed
 
-    d = _load_config("tiny,data=mcap")
-    assert d["data"]["source"] == "mcap"
+    d = _load_config("tiny")  # the README's main command: the tiny config goes through the OXE path
+    assert d == _load_config("tiny,data=mcap") and d["data"]["source"] == "mcap"
+    assert _load_config("tiny,data=synthetic")["data"]["source"] == "synthetic"
     d["data"].update(path=str(tmp_path / "gen"), num_episodes=8, episode_steps=8, batch_size=8)
     cfg = config_lib.from_dict(d)
     layouts = make_layouts(cfg.layout)

@@ -43,7 +43,7 @@ def tiny_checkpoint(tmp_path_factory):
     spec = importlib.util.spec_from_file_location("stage1_cfg_eval", os.path.join(ROOT, "configs", "stage1_oxe.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    d = mod.get_config("tiny").to_dict()
+    d = mod.get_config("tiny,data=synthetic").to_dict()
     d["layout"]["instruction_len"] = 96          # LIBERO prompts are up to ~90 bytes
     cfg = config_lib.from_dict(d)
     space, mcfg = cfg.token_space(), cfg.model_config()

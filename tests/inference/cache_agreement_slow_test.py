@@ -31,7 +31,7 @@ def checkpoint(tmp_path_factory):
     from dynin_jax.train import config as config_lib
     from dynin_jax.train import sharding as sh
     from dynin_jax.train.loop import Trainer
-    d = _module("configs/stage1_oxe.py", "stage1_cfg_slow").get_config("tiny").to_dict()
+    d = _module("configs/stage1_oxe.py", "stage1_cfg_slow").get_config("tiny,data=synthetic").to_dict()
     d["optim"].update(warmup_steps=5, total_steps=60, accum_steps=1)
     d["mesh"] = {"data": 1, "fsdp": 1, "tensor": 1}
     cfg = config_lib.from_dict(d)

@@ -30,7 +30,7 @@ def tiny_config(**layout):
     spec = importlib.util.spec_from_file_location("stage1_cfg", os.path.join(ROOT, "configs", "stage1_oxe.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    d = mod.get_config("tiny").to_dict()
+    d = mod.get_config("tiny,data=synthetic").to_dict()
     d["layout"].update(layout)
     return config_lib.from_dict(d)
 

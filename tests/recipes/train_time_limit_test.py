@@ -12,7 +12,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 
 def test_time_limit_stops_after_a_save_and_resumes(tmp_path):
-    d = load_config(os.path.join(ROOT, "configs", "stage1_oxe.py") + ":tiny")
+    d = load_config(os.path.join(ROOT, "configs", "stage1_oxe.py") + ":tiny,data=synthetic")
     d.pop("config_spec")
     d["data"].update(num_episodes=8, episode_steps=8)
     d["optim"].update(total_steps=3, warmup_steps=1, accum_steps=1)

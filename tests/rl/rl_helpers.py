@@ -26,7 +26,7 @@ def load_config_module(name):
 
 
 def tiny_train_config():
-    d = load_config_module("stage1_oxe").get_config("tiny").to_dict()
+    d = load_config_module("stage1_oxe").get_config("tiny,data=synthetic").to_dict()
     d["layout"]["instruction_len"] = 128
     return config_lib.from_dict(d)
 

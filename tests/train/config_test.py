@@ -15,7 +15,8 @@ def load_stage1(arg=""):
     spec = importlib.util.spec_from_file_location("stage1", os.path.join(ROOT, "configs", "stage1_oxe.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return mod.get_config(arg).to_dict()
+    # "tiny" means the in-memory generator here (the OXE-path default has its own tests)
+    return mod.get_config("tiny,data=synthetic" if arg == "tiny" else arg).to_dict()
 
 
 def test_paper_recipe_values():
