@@ -417,7 +417,16 @@ def _advance(xp, ph, t, conds):
     return nxt, xp.where(nxt == ph, t + 1, 0).astype(xp.int32)
 
 
-class DrawerSkill:
+class _FixtureSkill:
+    """Shared start of the fixture/push skills: a fresh SkillState at the current end-effector pose."""
+    eef: int
+
+    def reset(self, state) -> SkillState:
+        xp = xpl.namespace(state.ro.xpos)
+        return _new_state(xp, state.ro, self.eef)
+
+
+class DrawerSkill(_FixtureSkill):
     """Pull a drawer open (pinch its handle across x, tool pointing into the cabinet) or push it closed.
 
     Phases: 0 rise/turn to above a stand-off point in front of the handle, 6 down to it, 1 move in, 2 close the fingers (pull) /
@@ -435,9 +444,6 @@ class DrawerSkill:
         self.target = 0.008 if close else -0.17    # beyond the joint range: the limit stops the drawer
         self.handle_y = obj_lib.HANDLE_Y - obj_lib.HANDLE_HALF[1]   # handle's outer face (drawer frame)
 
-    def reset(self, state):
-        xp = xpl.namespace(state.ro.xpos)
-        return _new_state(xp, state.ro, self.eef)
 
     def act(self, state, s):
         ro = state.ro
@@ -481,7 +487,7 @@ class DrawerSkill:
         return a, s.replace(phase=nxt, timer=timer, anchor=anchor), done
 
 
-class KnobSkill:
+class KnobSkill(_FixtureSkill):
     """Turn the stove knob on: pinch it from above across its thin side, then yaw the hand by ~1 rad."""
 
     TURN = 1.0
@@ -493,9 +499,6 @@ class KnobSkill:
         self.eef = idx.eef_site
         self.top = 2 * obj_lib.KNOB_HALF[2]
 
-    def reset(self, state):
-        xp = xpl.namespace(state.ro.xpos)
-        return _new_state(xp, state.ro, self.eef)
 
     def act(self, state, s):
         ro = state.ro
@@ -531,10 +534,11 @@ class KnobSkill:
         return a, s.replace(phase=nxt, timer=timer, ref=ref), done
 
 
-class PushSkill:
+class PushSkill(_FixtureSkill):
     """Push a flat box-collision object (the plate) into a table region with the closed fingers.
 
-    Two axis-aligned legs (first along y to the region's y, then along x), each pushing on a face of the
+    Two axis-aligned legs (first along y to the region's y, then along x; SkillState.ref is the leg index,
+    0 at reset), each pushing on a face of the
     object's square collision box (a corner push turns and deflects it). Finger axis along world x, so the
     palm's long side lies across the table, clear of what is behind the plate (libero_goal's cabinet).
     Phases per leg: 0 above the pre-push point, 1 down, 2 push, 3 up (then the next leg, or done).
@@ -563,9 +567,6 @@ class PushSkill:
         y = xp.stack([0.0 * zx, 1.0 + 0.0 * zx, 0.0 * zx], -1)
         return xp.stack([xpl.cross(xp, y, z), y, z], -1)
 
-    def reset(self, state):
-        xp = xpl.namespace(state.ro.xpos)
-        return _new_state(xp, state.ro, self.eef)      # ref = leg index (0: along y, 1: along x)
 
     def act(self, state, s):
         ro = state.ro
@@ -608,7 +609,7 @@ class PushSkill:
         return a, s.replace(phase=nxt, timer=timer, anchor=anchor, ref=new_leg), done
 
 
-class DoorSkill:
+class DoorSkill(_FixtureSkill):
     """Close a hinged door (microwave) by pushing its outer face along the arc, tool down, fingers closed."""
 
     RADIUS = 0.20
@@ -620,9 +621,6 @@ class DoorSkill:
         self.qadr = idx.joint_qpos[f"{fixture}_microjoint"]
         self.eef = idx.eef_site
 
-    def reset(self, state):
-        xp = xpl.namespace(state.ro.xpos)
-        return _new_state(xp, state.ro, self.eef)
 
     def act(self, state, s):
         ro = state.ro
