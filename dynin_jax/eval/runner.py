@@ -89,21 +89,26 @@ def _load_done(cfg: EvalConfig, units: list[Unit], task_dir: str) -> dict:
 
 
 class _Progress:
+    """One bar per suite (episodes over every condition of that suite); the postfix names the condition
+    whose episodes finished last."""
+
     def __init__(self, cfg: EvalConfig, units: list[Unit], done: dict):
         self.bars = {}
         if not cfg.progress:
             return
         from tqdm.auto import tqdm
-        order = list(dict.fromkeys((u.condition.name, u.suite) for u in units))
-        for pos, (c, s) in enumerate(order):
-            us = [u for u in units if (u.condition.name, u.suite) == (c, s)]
-            desc = config_lib.short_suite(s) + ("" if c == "clean" else f" [{c}]")
-            self.bars[(c, s)] = tqdm(total=cfg.episodes * len(us), initial=cfg.episodes * sum(u.key in done for u in us),
-                                     desc=desc, unit="ep", position=pos, leave=True, dynamic_ncols=True)
+        suites = list(dict.fromkeys(u.suite for u in units))
+        for pos, suite in enumerate(suites):
+            us = [u for u in units if u.suite == suite]
+            self.bars[suite] = tqdm(total=cfg.episodes * len(us), initial=cfg.episodes * sum(u.key in done for u in us),
+                                    desc=config_lib.short_suite(suite), unit="ep", position=pos, leave=True,
+                                    dynamic_ncols=True)
 
     def update(self, unit: Unit, n: int):
-        bar = self.bars.get((unit.condition.name, unit.suite))
+        bar = self.bars.get(unit.suite)
         if bar is not None and n:
+            if unit.condition.name != "clean":
+                bar.set_postfix_str(unit.condition.name, refresh=False)
             bar.update(n)
 
     def close(self):
