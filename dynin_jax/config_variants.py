@@ -16,6 +16,26 @@ def parse_variants(arg: str, known: set[str]) -> dict:
     return out
 
 
+def config_section(name: str, cls, values, what: str = "config"):
+    """Typed section `cls(**values)` of a nested config dict. Unknown keys fail with a did-you-mean hint
+    (`{what}` names the config kind in the message); lists become tuples and mappings dicts, so the
+    frozen dataclasses stay hashable."""
+    import dataclasses
+    import difflib
+    from collections.abc import Mapping
+    fields = [f.name for f in dataclasses.fields(cls)]
+    unknown = [k for k in values if k not in fields]
+    if unknown:
+        hints = []
+        for k in unknown:
+            close = difflib.get_close_matches(k, fields, n=1)
+            hints.append(f"{name}.{k}" + (f" (did you mean {name}.{close[0]}?)" if close else ""))
+        raise ValueError(f"unknown {what} keys: {', '.join(hints)}")
+    kw = {k: (tuple(v) if isinstance(v, list) else dict(v) if isinstance(v, Mapping) else v)
+          for k, v in values.items()}
+    return cls(**kw)
+
+
 def plain(x):
     """Mappings -> dicts with str keys, lists/tuples -> lists, recursively (JSON/ml_collections-safe)."""
     from collections.abc import Mapping

@@ -14,10 +14,9 @@ Sections:
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from typing import Any, Mapping
 
-from dynin_jax.config_variants import plain
+from dynin_jax.config_variants import config_section, plain
 from dynin_jax.rl.ppo import PPOConfig
 from dynin_jax.rl.rollout import RewardConfig
 
@@ -87,20 +86,6 @@ class RLConfig:
         return {"kind": "rl", **{name: plain(dataclasses.asdict(getattr(self, name))) for name in _SECTIONS}}
 
 
-def _section(name: str, cls, values: Mapping[str, Any]):
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = [k for k in values if k not in fields]
-    if unknown:
-        hints = []
-        for k in unknown:
-            close = difflib.get_close_matches(k, list(fields), n=1)
-            hints.append(f"{name}.{k}" + (f" (did you mean {name}.{close[0]}?)" if close else ""))
-        raise ValueError(f"unknown rl config keys: {', '.join(hints)}")
-    kw = {k: (tuple(v) if isinstance(v, list) else dict(v) if isinstance(v, Mapping) else v)
-          for k, v in values.items()}
-    return cls(**kw)
-
-
 def from_dict(d: Mapping[str, Any]) -> RLConfig:
     """RLConfig from a nested mapping (`ConfigDict.to_dict()`); `kind` must be 'rl' if present."""
     d = dict(d)
@@ -110,4 +95,5 @@ def from_dict(d: Mapping[str, Any]) -> RLConfig:
     unknown = [k for k in d if k not in _SECTIONS]
     if unknown:
         raise ValueError(f"unknown rl config sections {unknown}; expected {sorted(_SECTIONS)}")
-    return RLConfig(**{name: _section(name, cls, d.get(name, {}) or {}) for name, cls in _SECTIONS.items()})
+    return RLConfig(**{name: config_section(name, cls, d.get(name, {}) or {}, "rl config")
+                        for name, cls in _SECTIONS.items()})

@@ -14,10 +14,9 @@ Field groups (documented in README "Configuration"):
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from typing import Any, Mapping
 
-from dynin_jax.config_variants import plain
+from dynin_jax.config_variants import config_section, plain
 from dynin_jax.model.config import ModelConfig
 from dynin_jax.objectives.layouts import LayoutConfig, Objective
 from dynin_jax.tokens import TokenSpace
@@ -172,23 +171,6 @@ class TrainConfig:
         return {name: plain(dataclasses.asdict(getattr(self, name))) for name in _SECTIONS}
 
 
-def _section(name: str, cls, values: Mapping[str, Any]):
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = [k for k in values if k not in fields]
-    if unknown:
-        hints = []
-        for k in unknown:
-            close = difflib.get_close_matches(k, list(fields), n=1)
-            hints.append(f"{name}.{k}" + (f" (did you mean {name}.{close[0]}?)" if close else ""))
-        raise ValueError(f"unknown config keys: {', '.join(hints)}")
-    kw = {}
-    for k, v in values.items():
-        if isinstance(v, list):
-            v = tuple(v)
-        kw[k] = dict(v) if isinstance(v, Mapping) else v
-    return cls(**kw)
-
-
 def from_dict(d: Mapping[str, Any]) -> TrainConfig:
     """Build a TrainConfig from a (nested) mapping, e.g. `ConfigDict.to_dict()`. Unknown keys fail."""
     d = dict(d)
@@ -197,5 +179,5 @@ def from_dict(d: Mapping[str, Any]) -> TrainConfig:
         raise ValueError(f"unknown config sections {unknown}; expected {sorted(_SECTIONS)}")
     if "layout" not in d:
         raise ValueError("config section 'layout' is required (image_tokens, instruction_len, action_len)")
-    return TrainConfig(**{name: _section(name, cls, d.get(name, {}) or {})
+    return TrainConfig(**{name: config_section(name, cls, d.get(name, {}) or {}, "config")
                           for name, cls in _SECTIONS.items()})

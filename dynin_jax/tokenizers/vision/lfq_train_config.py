@@ -13,9 +13,9 @@ Sections:
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from typing import Any, Mapping
 
+from dynin_jax.config_variants import config_section
 from dynin_jax.tokenizers.vision.magvit_config import MagvitConfig
 from dynin_jax.tokens import TokenSpace
 
@@ -159,18 +159,6 @@ class TokenizerTrainConfig:
         return {"kind": KIND, **d}
 
 
-def _section(name: str, cls, values: Mapping[str, Any]):
-    fields = [f.name for f in dataclasses.fields(cls)]
-    unknown = [k for k in values if k not in fields]
-    if unknown:
-        hints = []
-        for k in unknown:
-            close = difflib.get_close_matches(k, fields, n=1)
-            hints.append(f"{name}.{k}" + (f" (did you mean {name}.{close[0]}?)" if close else ""))
-        raise ValueError(f"unknown tokenizer config keys: {', '.join(hints)}")
-    return cls(**{k: dict(v) if isinstance(v, Mapping) else v for k, v in values.items()})
-
-
 def from_dict(d: Mapping[str, Any]) -> TokenizerTrainConfig:
     """From a nested mapping (e.g. `ConfigDict.to_dict()`); `kind` must be "tokenizer" if present."""
     d = dict(d)
@@ -180,4 +168,5 @@ def from_dict(d: Mapping[str, Any]) -> TokenizerTrainConfig:
     unknown = [k for k in d if k not in _SECTIONS]
     if unknown:
         raise ValueError(f"unknown tokenizer config sections {unknown}; expected {sorted(_SECTIONS)}")
-    return TokenizerTrainConfig(**{n: _section(n, cls, d.get(n) or {}) for n, cls in _SECTIONS.items()})
+    return TokenizerTrainConfig(**{n: config_section(n, cls, d.get(n) or {}, "tokenizer config")
+                                   for n, cls in _SECTIONS.items()})
