@@ -14,7 +14,6 @@ size and layout are used; --preset/--image-size/--patch are ignored).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import platform
 import sys
@@ -24,7 +23,6 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import emit  # noqa: E402
@@ -45,7 +43,7 @@ def random_policy_checkpoint(directory: str, preset: str, image_size: int, patch
     from dynin_jax.data.samples import compute_action_stats
     from dynin_jax.data.synthetic import generate_dataset
     from dynin_jax.train import config as config_lib
-    from dynin_jax.train.checkpoint import Checkpointer
+    from dynin_jax.train.checkpoint import save_weights
 
     root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
     spec = importlib.util.spec_from_file_location("_stage1", os.path.join(root, "configs", "stage1_oxe.py"))
@@ -55,15 +53,10 @@ def random_policy_checkpoint(directory: str, preset: str, image_size: int, patch
     d["layout"].update(instruction_len=128, image_tokens=(image_size // patch) ** 2)
     d["data"].update(image_size=image_size, patch=patch)
     cfg = config_lib.from_dict(d)
-    space, mcfg = cfg.token_space(), cfg.model_config()
+    mcfg = cfg.model_config()
     _, params = model_lib.init(mcfg, jax.random.key(0))
     stats = compute_action_stats(generate_dataset(0, 8, image_size=32, num_steps=8))
-    meta = {"step": 1, "micro_step": 1, "config": cfg.to_dict(), "token_space": space.to_dict(),
-            "model_config": dataclasses.asdict(mcfg), "action_stats": {k: v.to_dict() for k, v in stats.items()}}
-    ck = Checkpointer(directory)
-    ck.save(1, params, {"count": jnp.zeros((), jnp.int32)}, meta)
-    ck.close()
-    return directory
+    return save_weights(directory, cfg, params, stats)
 
 
 def bench(args, checkpoint: str, num_envs: int) -> dict:

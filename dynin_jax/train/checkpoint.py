@@ -6,6 +6,7 @@ rejected with a message naming the directory.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from typing import Any
 
@@ -114,3 +115,26 @@ def resolve_weights_path(path: str) -> tuple[str, int]:
     if not steps:
         raise CheckpointError(f"no finalized checkpoint steps in {path}")
     return path, steps[-1]
+
+
+def policy_meta(cfg, action_stats: dict, *, step: int, micro_step: int) -> dict[str, Any]:
+    """The meta item of a model checkpoint (what `Policy.load` and resuming read): step, micro-step (the data
+    state), the TrainConfig, its token space and model config, per-source action statistics, versions."""
+    return {"step": int(step), "micro_step": int(micro_step), "config": cfg.to_dict(),
+            "token_space": cfg.token_space().to_dict(), "model_config": dataclasses.asdict(cfg.model_config()),
+            "action_stats": {k: v.to_dict() for k, v in action_stats.items()},
+            "versions": {"jax": jax.__version__}}
+
+
+def save_weights(directory: str, cfg, params, action_stats: dict, *, step: int = 1,
+                 micro_step: int | None = None) -> str:
+    """Writes `params` as step `step` of a model checkpoint under `directory` (no optimizer state: a
+    placeholder), e.g. random weights for tests and benchmarks. Returns `directory`."""
+    import jax.numpy as jnp
+    ck = Checkpointer(directory)
+    try:
+        ck.save(step, params, {"count": jnp.zeros((), jnp.int32)},
+                policy_meta(cfg, action_stats, step=step, micro_step=step if micro_step is None else micro_step))
+    finally:
+        ck.close()
+    return directory

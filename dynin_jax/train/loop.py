@@ -21,7 +21,7 @@ import numpy as np
 from dynin_jax import model as model_lib
 from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, mixture_loss
 from dynin_jax.train import sharding as sh
-from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
+from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, policy_meta, resolve_weights_path
 from dynin_jax.train.config import TrainConfig
 from dynin_jax.train.data_feed import BatchFeed, build_feed
 from dynin_jax.train.metrics import MetricsWriter
@@ -130,11 +130,8 @@ class Trainer:
                                   f"differs from this run's {self.cfg.to_dict()['model']}")
 
     def meta(self, state: TrainState) -> dict:
-        return {"step": state.step, "micro_step": state.step * self.cfg.optim.accum_steps,
-                "config": self.cfg.to_dict(), "token_space": self.space.to_dict(),
-                "model_config": dataclasses.asdict(self.model_cfg),
-                "action_stats": {k: v.to_dict() for k, v in self.feed.action_stats.items()},
-                "versions": {"jax": jax.__version__}}
+        return policy_meta(self.cfg, self.feed.action_stats, step=state.step,
+                           micro_step=state.step * self.cfg.optim.accum_steps)
 
     def save(self, state: TrainState) -> None:
         self.ckpt.save(state.step, state.params, state.opt_state, self.meta(state))

@@ -2,13 +2,11 @@
 Policy restored from a tiny random checkpoint driving fake envs in two alternating groups, and process
 workers."""
 
-import dataclasses
 import importlib.util
 import json
 import os
 
 import jax
-import jax.numpy as jnp
 import pytest
 
 from dynin_jax.eval import EvalConfig, run_evaluation
@@ -39,22 +37,17 @@ def tiny_checkpoint(tmp_path_factory):
     from dynin_jax.data.samples import compute_action_stats
     from dynin_jax.data.synthetic import generate_dataset
     from dynin_jax.train import config as config_lib
-    from dynin_jax.train.checkpoint import Checkpointer
+    from dynin_jax.train.checkpoint import save_weights
     spec = importlib.util.spec_from_file_location("stage1_cfg_eval", os.path.join(ROOT, "configs", "stage1_oxe.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     d = mod.get_config("tiny,data=synthetic").to_dict()
     d["layout"]["instruction_len"] = 96          # LIBERO prompts are up to ~90 bytes
     cfg = config_lib.from_dict(d)
-    space, mcfg = cfg.token_space(), cfg.model_config()
+    mcfg = cfg.model_config()
     _, params = model_lib.init(mcfg, jax.random.key(0))
     stats = compute_action_stats(generate_dataset(0, 4, image_size=32, num_steps=8))
-    meta = {"step": 1, "micro_step": 1, "config": cfg.to_dict(), "token_space": space.to_dict(),
-            "model_config": dataclasses.asdict(mcfg), "action_stats": {k: v.to_dict() for k, v in stats.items()}}
-    path = str(tmp_path_factory.mktemp("ckpt") / "checkpoints")
-    ck = Checkpointer(path)
-    ck.save(1, params, {"count": jnp.zeros((), jnp.int32)}, meta)
-    ck.close()
+    path = save_weights(str(tmp_path_factory.mktemp("ckpt") / "checkpoints"), cfg, params, stats)
     return path, int(cfg.data.image_size), int(cfg.data.action_horizon)
 
 

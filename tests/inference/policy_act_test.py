@@ -1,12 +1,10 @@
 """Policy.load from an Orbax checkpoint (random tiny weights written here), batched act(), receding
 horizon, per-episode goals, metadata placeholders, metrics, and clear errors for bad inputs."""
 
-import dataclasses
 import importlib.util
 import os
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -19,7 +17,7 @@ from dynin_jax.inference.policy import ExecutionSettings, Policy, RecedingHorizo
 from dynin_jax.objectives import rollout_metadata_text
 from dynin_jax.tokenizers.text import ByteTokenizer
 from dynin_jax.train import config as config_lib
-from dynin_jax.train.checkpoint import Checkpointer
+from dynin_jax.train.checkpoint import save_weights
 
 from inference_fakes import RecordingBackbone
 
@@ -38,15 +36,11 @@ def tiny_config(**layout):
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     cfg = tiny_config()
-    space, mcfg = cfg.token_space(), cfg.model_config()
+    mcfg = cfg.model_config()
     _, params = model_lib.init(mcfg, jax.random.key(0))
     stats = compute_action_stats(generate_dataset(0, 8, image_size=32, num_steps=8))
-    meta = {"step": 3, "micro_step": 6, "config": cfg.to_dict(), "token_space": space.to_dict(),
-            "model_config": dataclasses.asdict(mcfg), "action_stats": {k: v.to_dict() for k, v in stats.items()}}
-    path = str(tmp_path_factory.mktemp("ckpt") / "checkpoints")
-    ck = Checkpointer(path)
-    ck.save(3, params, {"count": jnp.zeros((), jnp.int32)}, meta)
-    ck.close()
+    path = save_weights(str(tmp_path_factory.mktemp("ckpt") / "checkpoints"), cfg, params, stats, step=3,
+                        micro_step=6)
     return path, stats["synthetic_reach"]
 
 

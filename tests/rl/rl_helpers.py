@@ -1,7 +1,6 @@
 """Shared pieces of the rl tests: a tiny policy checkpoint (random weights, LIBERO-length
 instructions), controller checkpoints, and a controller that commits everything at once."""
 
-import dataclasses
 import importlib.util
 import os
 
@@ -13,7 +12,7 @@ from dynin_jax.data.samples import compute_action_stats
 from dynin_jax.data.synthetic import generate_dataset
 from dynin_jax.rl import controller as ctl
 from dynin_jax.train import config as config_lib
-from dynin_jax.train.checkpoint import Checkpointer
+from dynin_jax.train.checkpoint import Checkpointer, save_weights
 
 ROOT = os.path.join(os.path.dirname(__file__), "..", "..")
 
@@ -34,15 +33,10 @@ def tiny_train_config():
 def write_policy_checkpoint(path, seed=0):
     """A tiny random-weight policy checkpoint (as train.py writes them) -> its checkpoints dir."""
     cfg = tiny_train_config()
-    space, mcfg = cfg.token_space(), cfg.model_config()
+    mcfg = cfg.model_config()
     _, params = model_lib.init(mcfg, jax.random.key(seed))
     stats = compute_action_stats(generate_dataset(0, 8, image_size=32, num_steps=8))
-    meta = {"step": 1, "micro_step": 1, "config": cfg.to_dict(), "token_space": space.to_dict(),
-            "model_config": dataclasses.asdict(mcfg), "action_stats": {k: v.to_dict() for k, v in stats.items()}}
-    ck = Checkpointer(path)
-    ck.save(1, params, {"count": jnp.zeros((), jnp.int32)}, meta)
-    ck.close()
-    return path
+    return save_weights(path, cfg, params, stats)
 
 
 def commit_all_params(cfg, key=jax.random.key(0)):
