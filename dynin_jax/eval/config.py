@@ -156,27 +156,9 @@ def resolve_suites(names) -> tuple:
     return tuple(out)
 
 
-def _perturb_module():
-    try:
-        from dynin_jax.envs.mjx_libero import perturb
-    except ImportError as e:
-        raise ValueError(f"--perturb needs dynin_jax.envs.mjx_libero.perturb (LIBERO-Plus perturbations), "
-                         f"which is not importable here: {e}") from e
-    return perturb
-
-
-def _instructions_module():
-    try:
-        from dynin_jax.envs.mjx_libero import instructions
-    except ImportError as e:
-        raise ValueError(f"--instructions needs dynin_jax.envs.mjx_libero.instructions (instruction tracks), "
-                         f"which is not importable here: {e}") from e
-    return instructions
-
-
 def perturb_families(spec: str) -> list[tuple[str, int]]:
     """'camera=2,light=1' -> [('camera', 2), ('light', 1)] after perturb.parse_perturb accepted it."""
-    mod = _perturb_module()
+    from dynin_jax.envs.mjx_libero import perturb as mod
     p = mod.parse_perturb(spec)
     fams = [(f, int(getattr(p, f, 0) or 0)) for f in mod.FAMILIES]
     return [(f, lv) for f, lv in fams if lv]
@@ -202,7 +184,7 @@ def conditions(cfg: EvalConfig) -> list[Condition]:
         base.append(Condition())
     if not cfg.instructions:
         return base
-    mod = _instructions_module()
+    from dynin_jax.envs.mjx_libero import instructions as mod
     tracks = tuple(getattr(mod, "TRACKS", ()))
     for t in cfg.instructions:
         if t not in tracks:
