@@ -83,7 +83,7 @@ class FakeEnv:
             obs["agentview_image"] = img
         return obs
 
-    def step(self, state, actions):
+    def step(self, state, actions, render: bool = True):
         a = np.asarray(actions, np.float32)
         if a.shape != (self.num_envs, 7):
             raise ValueError(f"actions must be [{self.num_envs}, 7], got {a.shape}")

@@ -13,7 +13,6 @@ A lane never moves between threads/processes: MuJoCo's EGL renderer contexts are
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import os
 import time
 import zlib
@@ -74,19 +73,6 @@ def env_instructions(env, state, track: str | None, default: str) -> list[str]:
     return [default] * env.num_envs
 
 
-def make_stepper(env):
-    """(state, actions, render) -> step tuple; skips rendering on steps whose images nobody looks at."""
-    fn = getattr(env, "_step", None)
-    if fn is not None:
-        try:
-            ok = "render_obs" in inspect.signature(fn).parameters
-        except (TypeError, ValueError):
-            ok = False
-        if ok:
-            return lambda s, a, render: fn(s, a, render_obs=render)
-    return lambda s, a, render: env.step(s, a)
-
-
 class Lane:
     def __init__(self, spec: RunSpec, lane_id: int):
         self.spec, self.id = spec, lane_id
@@ -104,7 +90,6 @@ class Lane:
             from dynin_jax.envs.mjx_libero import perturb
             kw["perturb"] = perturb.parse_perturb(unit.condition.perturb)
         self.env = s.env_factory(unit.task_name, s.lane_size, **kw)
-        self.step_fn = make_stepper(self.env)
         self.unit = unit
         self.t0 = time.perf_counter()
         self.waves = [np.arange(a, min(a + s.lane_size, s.episodes)) for a in range(0, s.episodes, s.lane_size)]
@@ -141,7 +126,7 @@ class Lane:
             self.rng = np.random.default_rng([s.seed, unit_hash(self.unit.key), self.wave])
 
     def _step(self, actions, render: bool):
-        self.state, obs, _, done, info = self.step_fn(self.state, actions, render or self.recording)
+        self.state, obs, _, done, info = self.env.step(self.state, actions, render=render or self.recording)
         self.env_steps += self.spec.lane_size
         if self.recording:
             self.frames.append(np.asarray(obs[f"{CAMERA}_image"]))

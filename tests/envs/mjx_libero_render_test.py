@@ -25,6 +25,18 @@ def test_both_cameras_batched(size):
 
 
 @needs_gl
+def test_step_without_render_leaves_images_out_and_the_physics_unchanged():
+    env = mjx_libero.make("libero_spatial/0", num_envs=2, cameras=("agentview",), image_size=32)
+    keys = jax.random.split(jax.random.key(0), 2)
+    a = np.full((2, 7), 0.3, np.float32)
+    s1, obs1, *_ = env.step(env.reset(keys, init_ids=[0, 1]), a)
+    s2, obs2, *_ = env.step(env.reset(keys, init_ids=[0, 1]), a, render=False)
+    assert "agentview_image" in obs1 and "agentview_image" not in obs2
+    np.testing.assert_array_equal(np.asarray(s1.physics), np.asarray(s2.physics))
+    np.testing.assert_array_equal(obs1["state"], obs2["state"])
+
+
+@needs_gl
 def test_conventions_are_flips_of_the_upright_view():
     kw = dict(num_envs=1, cameras=("agentview",), image_size=64)
     imgs = {}

@@ -29,9 +29,9 @@ class Timeline:
 
 
 class TimedEnv(FakeEnv):
-    def step(self, state, actions):
+    def step(self, state, actions, render=True):
         t0 = time.perf_counter()
-        out = super().step(state, actions)
+        out = super().step(state, actions, render)
         time.sleep(0.004)
         TL.add("env", t0, time.perf_counter())
         return out

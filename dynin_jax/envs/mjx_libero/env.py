@@ -209,10 +209,11 @@ class Env:
                 bad = np.argwhere(~np.isfinite(a))[0].tolist()
                 raise ValueError(f"actions contain NaN/inf at [env, dim]={bad}")
 
-    def step(self, state: EnvState, actions):
-        """-> (state, obs, reward float32[N], done bool[N], info dict)."""
+    def step(self, state: EnvState, actions, render: bool = True):
+        """-> (state, obs, reward float32[N], done bool[N], info dict). render=False leaves the camera
+        images out of obs (proprio only) for steps whose images nobody looks at."""
         self._check_actions(actions)
-        return self._step(state, actions, render_obs=True)
+        return self._step(state, actions, render_obs=render)
 
     def _step(self, state, actions, render_obs):
         if self.cfg.backend == "c":
