@@ -27,8 +27,6 @@ from typing import Any, Sequence
 
 from dynin_jax.config_variants import plain
 from dynin_jax.recipes import stages as st
-# a trained LFQ tokenizer checkpoint as the policy's vision tokenizer (+ decode)
-from dynin_jax.tokenizers.vision.checkpoint_io import CheckpointVisionTokenizer as LFQVision
 
 STAGES = ("collect", "tokenizer", "train", "evaluate", "report")
 # inputs whose change keeps a stage's finished units (it just does the missing ones); any other change
@@ -79,13 +77,6 @@ def apply_overrides(cfg: dict, overrides: Sequence[str]) -> dict:
 
 
 # ---- vision tokenizer adapters ---------------------------------------------------------------------
-def register_tokenizer(path: str) -> None:
-    """Make Policy.load resolve `data.vision_tokenizer=path` (the registry is keyed by name)."""
-    from dynin_jax.inference.policy import VISION_TOKENIZERS, register_vision_tokenizer
-    if path not in VISION_TOKENIZERS:
-        register_vision_tokenizer(path, lambda train_cfg, space: LFQVision(path, space))
-
-
 def image_decoder(policy):
     """tokens int[N, n] -> uint8[N, S, S, 3] with the policy's vision tokenizer."""
     s = int(policy.cfg.data.image_size)
@@ -489,8 +480,7 @@ class Recipe:
         """The trained checkpoint as a Policy (loaded once per invocation)."""
         if getattr(self, "_policy", None) is None:
             from dynin_jax.inference.policy import Policy
-            if self.cfg["tokenizer"]["kind"] == "lfq":
-                register_tokenizer(self.tokenizer_dir)
+            # an LFQ run's data.vision_tokenizer is the tokenizer directory, which Policy resolves itself
             self._policy = Policy.load(self.checkpoint_dir)
         return self._policy
 

@@ -110,7 +110,7 @@ def test_lfq_tokenizer_stage_on_fake_demos(tmp_path, monkeypatch):
     assert r.run(stages=["collect", "tokenizer"]) == {"collect": "ran", "tokenizer": "ran"}
     m = st.Unit(str(tmp_path), "tokenizer").marker()["summary"]
     assert m["kind"] == "lfq" and m["step"] == 3 and m["tokens_per_image"] == 16 and "psnr" in m["eval"]
-    from dynin_jax.recipes.libero import LFQVision
+    from dynin_jax.tokenizers.vision.checkpoint_io import CheckpointVisionTokenizer as LFQVision
     from dynin_jax.tokens import TokenSpace
     space = TokenSpace.tiny()
     v = LFQVision(r.tokenizer_dir, space)
