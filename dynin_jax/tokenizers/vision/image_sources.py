@@ -15,6 +15,7 @@ built-in ones from `data` settings; pass your own (e.g. simulator renders) to
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
@@ -47,8 +48,10 @@ def _frame_files(path: str) -> list[str]:
     return [path]
 
 
+@functools.lru_cache(maxsize=2)  # the trainer asks twice (training stream, held-out set): read the files once
 def load_frames(path: str, image_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """(images uint8[N, S, S, 3], episode int32[N]) from demo files (both cameras) or an image .npz."""
+    """(images uint8[N, S, S, 3], episode int32[N]) from demo files (both cameras) or an image .npz.
+    The arrays are shared between calls: read-only."""
     images, episode, next_ep = [], [], 0
     for f in _frame_files(path):
         if f.endswith(".npz"):
@@ -69,11 +72,14 @@ def load_frames(path: str, image_size: int) -> tuple[np.ndarray, np.ndarray]:
     if not images:
         raise ValueError(f"data.frames_path={path!r}: no frames found")
     out = np.concatenate(images)
+    out.flags.writeable = False
     if out.dtype != np.uint8 or out.ndim != 4 or out.shape[1:] != (image_size, image_size, 3):
         raise ValueError(f"frames in {path!r} are {out.dtype}{list(out.shape[1:])}; data.image_size={image_size} "
                          f"expects uint8[{image_size}, {image_size}, 3] (collect demos with --image-size "
                          f"{image_size})")
-    return out, np.concatenate(episode).astype(np.int32)
+    episode = np.concatenate(episode).astype(np.int32)
+    episode.flags.writeable = False
+    return out, episode
 
 
 def split_frames(episode: np.ndarray, heldout_every: int) -> tuple[np.ndarray, np.ndarray]:
