@@ -1,7 +1,8 @@
 r"""Wall time of a batched mjx_libero evaluation (issue 9: 2000 episodes of a `small` policy < 10 min on one H100).
 
 One JSON object per line: wall_s (everything, as evaluate.py), rollout_s (wall minus policy compilation),
-episodes, env_steps, env_steps_per_s, policy queries, queries_per_s, the
+episodes, env_steps (slot steps: every env of every lane step), env_steps_per_s, live_env_steps (steps of
+live episodes), env_utilisation (live / slot steps), policy queries, queries_per_s, the
 time the main thread spent in policy queries and waiting for env workers (overlap = both well below
 wall), and the success macro-average. `--compare-serial` also runs the same evaluation with one policy
 group and one worker (env steps and queries alternate) as the baseline.
@@ -75,6 +76,10 @@ def random_weights_policy(config_path: str, args):
                   execution=ExecutionSettings(execute_steps=args.execute_steps or 0), **kw)
 
 
+def _round(x, nd):
+    return None if x is None else round(x, nd)
+
+
 def run_once(label: str, cfg, env_factory=None, policy=None) -> dict:
     from dynin_jax.eval.runner import run_evaluation
     s = run_evaluation(cfg, env_factory=env_factory, policy=policy)
@@ -82,6 +87,7 @@ def run_once(label: str, cfg, env_factory=None, policy=None) -> dict:
     run_s = s["wall_s"] - t.get("warmup_s", 0.0)      # rollouts only (policy compilation excluded)
     row = {"run": label, "device": _device(), "wall_s": round(s["wall_s"], 2), "rollout_s": round(run_s, 2),
            "episodes": s["episodes"], "env_steps": s["env_steps"], "env_steps_per_s": round(s["env_steps"] / run_s, 1),
+           "live_env_steps": s.get("live_env_steps"), "env_utilisation": _round(s.get("env_utilisation"), 4),
            "policy_queries": t["policy_queries"], "queries_per_s": round(t["policy_queries"] / run_s, 2),
            "policy_s": round(t["policy_s"], 2), "env_wait_s": round(t["env_wait_s"], 2),
            "warmup_s": round(t.get("warmup_s", 0.0), 2),

@@ -94,6 +94,8 @@ def main(argv=None, **run_kw) -> int:
         return 2
     brief = {"macro_average": summary["macro_average"], "per_suite": summary["per_suite"],
              "episodes": summary["episodes"], "wall_s": round(summary["wall_s"], 1), "out": cfg.out}
+    if summary.get("env_utilisation") is not None:
+        brief["env_utilisation"] = round(summary["env_utilisation"], 3)
     for k in ("robustness", "instruction_tracks"):
         if k in summary:
             brief[k] = summary[k]

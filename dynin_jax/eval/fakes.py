@@ -72,6 +72,13 @@ class FakeEnv:
         return FakeState(t=np.zeros(n, np.int32), done=np.zeros(n, bool), success=np.zeros(n, bool),
                          init_id=ids, pushes=np.zeros(n, np.int32))
 
+    def reset_slots(self, state, keys, init_ids, mask):
+        """Fresh episodes in the slots where mask is set (Env.reset_slots); the others keep their state."""
+        m = np.asarray(mask, bool)
+        fresh = self.reset(keys, init_ids=init_ids)
+        return FakeState(**{f.name: np.where(m, getattr(fresh, f.name), getattr(state, f.name))
+                            for f in dataclasses.fields(FakeState)})
+
     def observe(self, state) -> dict:
         obs = {"state": np.zeros((self.num_envs, 8), np.float32)}
         if self.cameras:

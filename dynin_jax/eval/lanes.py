@@ -1,17 +1,25 @@
-"""Worker side of an evaluation: a *lane* is one batched environment that runs one unit (task x condition)
-at a time, in waves of `lane_size` episodes (wave w = initial states w*lane_size ...; the last wave is
-padded with repeated states whose results are dropped).
+"""Worker side of an evaluation: a *lane* is one batched environment of `lane_size` slots that runs one unit
+(task x condition) at a time. The unit's initial states 0 .. episodes-1 fill the slots in order; a slot whose
+episode has ended is refilled with the next pending initial state at the next chunk boundary (every env step
+for built-in agents, every executed chunk for a remote policy) until the unit's episodes are exhausted; then
+finished slots idle until the lane's last episode ends (a unit with fewer episodes than slots pads the rest
+with repeated states whose results are dropped). Episode reset keys depend on (seed, unit, initial-state id)
+only, so an episode's outcome does not depend on the lane layout or on which slot runs it.
 
 Two ways to drive a lane:
   * closed loop (`run_unit`): a built-in agent (scripted expert, uniform random) acts inside the worker;
   * remote policy (`start_unit` / `execute`): the worker returns images, the main process queries the
-    policy for a whole group of lanes and sends back the chunk to execute (receding horizon).
+    policy for a whole group of lanes and sends back the chunk to execute (receding horizon). Each message
+    names the slots whose episodes started since the last one (`reset_slots`): the policy forgets their
+    per-env state (goal images) before the next query.
 
 A lane never moves between threads/processes: MuJoCo's EGL renderer contexts are thread-affine.
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import dataclasses
 import os
 import time
@@ -79,12 +87,11 @@ class Lane:
         self.env = None
         self.unit = None
 
-    # -- unit / wave lifecycle ------------------------------------------------------------------
+    # -- unit / slot lifecycle ------------------------------------------------------------------
     def _begin_unit(self, unit):
         s = self.spec
         kw: dict[str, Any] = {"backend": s.backend}
-        record = s.videos > 0
-        if s.needs_images or record:
+        if s.needs_images or s.videos > 0:
             kw.update(cameras=(CAMERA,), image_size=s.image_size)
         if unit.condition.perturb:
             from dynin_jax.envs.mjx_libero import perturb
@@ -92,77 +99,118 @@ class Lane:
         self.env = s.env_factory(unit.task_name, s.lane_size, **kw)
         self.unit = unit
         self.t0 = time.perf_counter()
-        self.waves = [np.arange(a, min(a + s.lane_size, s.episodes)) for a in range(0, s.episodes, s.lane_size)]
-        self.wave = -1
+        n = s.lane_size
+        self.pending = collections.deque(range(s.episodes))
+        first = [self.pending.popleft() for _ in range(min(n, s.episodes))]
+        self.ids = np.resize(np.asarray(first, np.int32), n).astype(np.int32)   # slot -> initial-state id
+        self.active = np.zeros(n, bool)        # slot holds a real episode whose result is not recorded yet
+        self.active[: len(first)] = True
         self.results: dict[int, tuple[bool, int]] = {}
-        self.videos: list[str] = []
-        self.saved = [0, 0]            # videos written so far: successes, failures
+        self.videos: dict[int, tuple[str, bool]] = {}   # episode -> (path, success) of mp4s written
+        self.frames: list[list | None] = [None] * n      # per slot: frames of its episode (if it may need a video)
         self.env_steps = 0
         self.instruction = instruction_for(self.env, self.env.task, unit.condition.track)
+        self.es = None
+        self.rngs: list = [None] * n
+        self.reset_pending: list[int] = []     # slots started since the last query message
+        self.state = self.env.reset(episode_keys(s.seed, unit.key, self.ids), init_ids=self.ids)
+        self._started(np.arange(n))
 
-    def _start_wave(self):
+    def _may_need_video(self, ep: int, success: bool | None = None) -> bool:
+        """Can episode `ep` (outcome unknown when None) still be among the first N successes / failures?"""
+        n = self.spec.videos
+        if n <= 0:
+            return False
+        kinds = (True, False) if success is None else (bool(success),)
+        return any(sum(1 for e, (ok, _) in self.results.items() if e < ep and ok == k) < n for k in kinds)
+
+    def _images(self):
+        if self.images is None:
+            self.images = np.asarray(self.env.observe(self.state)[f"{CAMERA}_image"])
+        return self.images
+
+    def _started(self, slots):
+        """Per-slot setup of the episodes just reset in `slots` (agent state, instructions, first frame)."""
         s = self.spec
-        self.wave += 1
-        ids = self.waves[self.wave]
-        self.n_real = len(ids)
-        padded = np.resize(ids, s.lane_size).astype(np.int32)
-        self.ids = padded
-        keys = episode_keys(s.seed, self.unit.key, padded)
-        self.state = self.env.reset(keys, init_ids=padded)
+        self.images = None
+        mask = np.zeros(s.lane_size, bool)
+        mask[slots] = True
         self.instructions = env_instructions(self.env, self.state, self.unit.condition.track, self.instruction)
-        self.recording = s.videos > 0 and min(self.saved) < s.videos
-        self.frames = []
-        self.obs = None
-        if self.recording or s.needs_images:
-            self.obs = self.env.observe(self.state)
-        if self.recording:
-            self.frames.append(np.asarray(self.obs[f"{CAMERA}_image"]))
         if s.local_agent == "expert":
+            from dynin_jax.envs.mjx_libero import xp as xpl
             from dynin_jax.envs.mjx_libero.experts import Expert
             if getattr(self, "_expert_env", None) is not self.env:
                 self._expert, self._expert_env = Expert(self.env), self.env
-            self.es = self._expert.reset(self.state)
+            fresh = self._expert.reset(self.state)
+            self.es = fresh if self.es is None or mask.all() else xpl.merge_rows(mask, fresh, self.es)
         elif s.local_agent == "random":
-            self.rng = np.random.default_rng([s.seed, unit_hash(self.unit.key), self.wave])
+            for j in slots:   # per-episode streams: a function of (seed, unit, initial-state id) like the reset keys
+                self.rngs[j] = np.random.default_rng([s.seed, unit_hash(self.unit.key), int(self.ids[j])])
+        record = [j for j in slots if self.active[j] and self._may_need_video(int(self.ids[j]))]
+        for j in slots:
+            self.frames[j] = None
+        if record:
+            img = self._images()
+            for j in record:
+                self.frames[j] = [img[j].copy()]      # copies: a slot's frames do not pin whole batches
+        self.reset_pending.extend(int(j) for j in slots)
 
-    def _step(self, actions, render: bool):
-        self.state, obs, _, done, info = self.env.step(self.state, actions, render=render or self.recording)
+    def _step(self, actions):
+        live = self.active & ~np.asarray(self.state.done)
+        rec = [j for j in np.flatnonzero(live) if self.frames[j] is not None]
+        self.state, obs, _, done, info = self.env.step(self.state, actions, render=bool(rec))
         self.env_steps += self.spec.lane_size
-        if self.recording:
-            self.frames.append(np.asarray(obs[f"{CAMERA}_image"]))
+        self.images = np.asarray(obs[f"{CAMERA}_image"]) if rec else None
+        for j in rec:
+            self.frames[j].append(self.images[j].copy())
         return np.asarray(done)
 
-    def _wave_done(self) -> bool:
-        return bool(np.all(np.asarray(self.state.done)))
-
-    def _finish_wave(self):
-        success = np.asarray(self.state.success)
-        t = np.asarray(self.state.t)
-        outcomes = []
-        for j in range(self.n_real):
-            ep = int(self.ids[j])
-            self.results[ep] = (bool(success[j]), int(t[j]))
-            outcomes.append((ep, bool(success[j])))
-        if self.recording:
-            frames = np.stack(self.frames)            # [T+1, N, H, W, 3]
-            chosen = video_lib.select(outcomes, self.spec.videos, *self.saved)
-            for ep, ok in chosen:
-                j = int(np.where(self.ids[: self.n_real] == ep)[0][0])
-                path = os.path.join(self.spec.video_dir, self.unit.key, video_lib.video_name(ep, ok))
-                video_lib.write_mp4(path, frames[: int(t[j]) + 1, j], self.spec.video_fps)
-                self.videos.append(os.path.relpath(path, os.path.dirname(self.spec.video_dir)))
-                self.saved[0 if ok else 1] += 1
-        self.frames = []
-        return self.n_real
+    def _boundary(self) -> int:
+        """Chunk boundary: records the episodes that ended, refills their slots from the pending initial
+        states; returns how many episodes ended."""
+        s = self.spec
+        done = np.asarray(self.state.done)
+        success, t = np.asarray(self.state.success), np.asarray(self.state.t)
+        ended = np.flatnonzero(self.active & done)
+        for j in ended:
+            ep, ok, steps = int(self.ids[j]), bool(success[j]), int(t[j])
+            self.results[ep] = (ok, steps)
+            self.active[j] = False
+            frames, self.frames[j] = self.frames[j], None
+            if frames is not None and self._may_need_video(ep, ok):
+                path = os.path.join(s.video_dir, self.unit.key, video_lib.video_name(ep, ok))
+                video_lib.write_mp4(path, np.stack(frames[: steps + 1]), s.video_fps)
+                self.videos[ep] = (path, ok)
+        free = np.flatnonzero(~self.active)[: len(self.pending)]
+        if len(free):
+            for j in free:
+                self.ids[j] = self.pending.popleft()
+            self.active[free] = True
+            mask = np.zeros(s.lane_size, bool)
+            mask[free] = True
+            keys = episode_keys(s.seed, self.unit.key, self.ids)
+            self.state = self.env.reset_slots(self.state, keys, self.ids, mask)
+            self._started(free)
+        return len(ended)
 
     def _unit_result(self) -> dict:
         u = self.unit
+        chosen = set(video_lib.select([(e, ok) for e, (ok, _) in self.results.items()], self.spec.videos))
+        for ep, (path, ok) in list(self.videos.items()):   # written while it could still be among the first N
+            if (ep, ok) not in chosen:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(path)
+                del self.videos[ep]
+        videos = [os.path.relpath(p, os.path.dirname(self.spec.video_dir)) for p, _ in self.videos.values()]
         eps = [{"init_id": ep, "success": ok, "steps": st} for ep, (ok, st) in sorted(self.results.items())]
         res = {"key": u.key, "suite": u.suite, "task": u.index, "condition": u.condition.name,
                "name": getattr(self.env.task, "name", u.task_name), "instruction": self.instruction,
-               "max_steps": int(self.env.max_steps), "episodes": eps, "videos": sorted(self.videos),
-               "env_steps": int(self.env_steps), "wall_s": round(time.perf_counter() - self.t0, 3)}
+               "max_steps": int(self.env.max_steps), "episodes": eps, "videos": sorted(videos),
+               "env_steps": int(self.env_steps), "live_env_steps": int(sum(st for _, st in self.results.values())),
+               "wall_s": round(time.perf_counter() - self.t0, 3)}
         self.unit = None
+        self.state = self.es = self.images = None
+        self.frames = []
         return res
 
     # -- closed loop ----------------------------------------------------------------------------
@@ -170,49 +218,39 @@ class Lane:
         if self.spec.local_agent not in LOCAL_AGENTS:
             raise ValueError(f"run_unit needs a built-in agent {LOCAL_AGENTS}, got {self.spec.local_agent!r}")
         self._begin_unit(unit)
-        for _ in self.waves:
-            self._start_wave()
-            for _ in range(int(self.env.max_steps)):
-                if self.spec.local_agent == "expert":
-                    actions, self.es = self._expert.act(self.state, self.es)
-                else:
-                    actions = self.rng.uniform(-1.0, 1.0, (self.spec.lane_size, 7)).astype(np.float32)
-                if np.all(self._step(np.asarray(actions, np.float32), render=False)):
-                    break
-            self._finish_wave()
+        while self.active.any():
+            if self.spec.local_agent == "expert":
+                actions, self.es = self._expert.act(self.state, self.es)
+            else:
+                actions = np.stack([r.uniform(-1.0, 1.0, 7) for r in self.rngs])
+            self._step(np.asarray(actions, np.float32))
+            self._boundary()
         return self._unit_result()
 
     # -- remote policy --------------------------------------------------------------------------
-    def _query_msg(self, new_wave: bool, finished: int = 0, result=None) -> dict:
+    def _query_msg(self, finished: int = 0, result=None) -> dict:
         images = None
         if result is None and self.spec.needs_images:
-            images = np.asarray(self.obs[f"{CAMERA}_image"])
-        return {"images": images, "instructions": self.instructions, "new_wave": new_wave,
+            images = self._images()
+        resets, self.reset_pending = self.reset_pending, []
+        return {"images": images, "instructions": self.instructions, "reset_slots": resets,
                 "episodes_finished": finished, "unit_result": result}
 
     def start_unit(self, unit) -> dict:
         self._begin_unit(unit)
-        self._start_wave()
-        return self._query_msg(new_wave=True)
+        return self._query_msg()
 
     def execute(self, chunk) -> dict:
-        """chunk: float32[lane_size, k, 7] -> the next query's message (a new wave, or the unit's result)."""
+        """chunk: float32[lane_size, k, 7] -> the next query's message (or the unit's result once its last
+        episode has ended). Slots refilled at the end of the chunk are listed in the message's reset_slots."""
         chunk = np.asarray(chunk, np.float32)
-        k = chunk.shape[1]
-        for i in range(k):
-            done = self._step(chunk[:, i], render=False)
-            if np.all(done):
+        for i in range(chunk.shape[1]):
+            if np.all(self._step(chunk[:, i])):
                 break
-        if not self._wave_done():
-            if self.spec.needs_images:
-                self.obs = self.env.observe(self.state) if not self.recording else {
-                    f"{CAMERA}_image": self.frames[-1]}
-            return self._query_msg(new_wave=False)
-        finished = self._finish_wave()
-        if self.wave + 1 < len(self.waves):
-            self._start_wave()
-            return self._query_msg(new_wave=True, finished=finished)
-        return self._query_msg(new_wave=False, finished=finished, result=self._unit_result())
+        finished = self._boundary()
+        if self.active.any():
+            return self._query_msg(finished=finished)
+        return self._query_msg(finished=finished, result=self._unit_result())
 
 
 class WorkerCore:

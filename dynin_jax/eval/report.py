@@ -108,6 +108,9 @@ def summarize(config: dict, conditions, results: dict, wall_s: float, extra: dic
     summary["latency"] = lat
     summary["episodes"] = int(sum(r["episodes"] for r in rows))
     summary["env_steps"] = int(sum(r.get("env_steps", 0) for r in results.values()))
+    # env steps of live episodes (= the episodes' step counts) over slot steps (every env of every lane step)
+    summary["live_env_steps"] = int(sum(e["steps"] for r in results.values() for e in r["episodes"]))
+    summary["env_utilisation"] = summary["live_env_steps"] / summary["env_steps"] if summary["env_steps"] else None
     summary.update(extra or {})
     return as_jsonable(summary)
 
@@ -130,8 +133,10 @@ def to_csv(summary: dict) -> str:
 def to_markdown(summary: dict) -> str:
     cfg = summary["config"]
     who = cfg.get("checkpoint") or cfg.get("policy")
+    util = summary.get("env_utilisation")
+    util = "" if util is None else f" (env utilisation {_fmt(util, True)} %)"
     lines = [f"# mjx_libero evaluation: {who}", "",
-             f"{summary['episodes']} episodes, {summary['wall_s']:.1f} s wall; policy {cfg.get('policy')}, "
+             f"{summary['episodes']} episodes, {summary['wall_s']:.1f} s wall{util}; policy {cfg.get('policy')}, "
              f"composition {cfg.get('composition') or 'default'}, "
              f"decode {cfg.get('decode') or cfg.get('schedule') or 'default'}"
              f"{'' if cfg.get('block') is None else ', block ' + str(cfg['block'])}"

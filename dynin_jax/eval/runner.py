@@ -1,6 +1,7 @@
 """`run_evaluation(EvalConfig) -> summary dict`: batched, overlapped, resumable LIBERO rollouts.
 
-Layout: `num_envs` environments form lanes of `lane_size` (one task at a time per lane, in waves);
+Layout: `num_envs` environments form lanes of `lane_size` (one task at a time per lane; a slot whose
+episode ended is refilled with the task's next initial state at the next chunk boundary, lanes.py);
 lanes are dealt to `groups` policy batches and to `workers` env workers such that every worker holds
 lanes of every group. The main thread queries the policy for group g while the workers step the other
 groups' lanes (device compute releases the GIL; process workers run C MuJoCo truly in parallel), so
@@ -288,8 +289,8 @@ def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progr
             assign(lane)
             return
         lane.images, lane.instructions = msg["images"], list(msg["instructions"])
-        if msg["new_wave"]:
-            driver.reset(lane.group, np.arange(lane.row, lane.row + lane.size))
+        if len(msg["reset_slots"]):        # episodes that started in these slots: forget their per-env state
+            driver.reset(lane.group, lane.row + np.asarray(msg["reset_slots"], np.int64))
 
     for lane in lanes:
         assign(lane)

@@ -1,5 +1,5 @@
 """The evaluation table of a fake policy with known outcomes is exact, whatever the lane layout; the
-JSON, CSV and Markdown outputs agree; policy goals are reset at every new wave."""
+JSON, CSV and Markdown outputs agree; policy goals are reset per slot, whenever a slot starts an episode."""
 
 import csv
 import json
@@ -76,11 +76,24 @@ def test_json_csv_md_agree(tmp_path):
         assert len(json.loads(f.read_text())["episodes"]) == 7
 
 
-def test_goal_reset_rows_follow_waves(tmp_path):
-    # one lane of 3 envs in one group: 7 episodes per task -> waves of 3, 3, 1 (+2 padding) per task
+def test_goal_reset_rows_follow_refilled_slots(tmp_path):
+    # one lane of 3 slots, horizon 3 (chunk boundaries every 3 steps), 7 episodes of spatial/0, max_steps 12:
+    # episodes 1, 2, 4, 5 succeed after 3, 4, 2, 3 steps; 0, 3, 6 run 12 steps. Slots start 0, 1, 2; at t=3
+    # slot 1 (ep 1 done) gets ep 3, at t=6 slot 2 (ep 2) gets ep 4, at t=9 slot 2 gets ep 5, at t=12 slot 0
+    # (ep 0; ep 5 also ended) gets ep 6 and slot 2 idles: the policy forgets exactly the refilled slots
     s, pol = run(tmp_path, suites=("spatial",), tasks=(0,), num_envs=3, envs_per_task=3, groups=1, workers=1)
-    assert pol.resets == [[0, 1, 2]] * 3
+    assert pol.resets == [[0, 1, 2], [1], [2], [2], [0]]
     assert s["per_task"][0]["episodes"] == 7
+    assert s["env_steps"] == 3 * 24 and s["live_env_steps"] == 12 * 3 + 3 + 4 + 2 + 3
+    assert s["env_utilisation"] == pytest.approx(48 / 72)
+
+
+def test_reset_rows_are_batch_rows_of_the_group(tmp_path):
+    # two lanes of 2 in one group: the second lane's slots are rows 2, 3 of the group's batch
+    s, pol = run(tmp_path, suites=("spatial",), tasks=(0, 1), num_envs=4, envs_per_task=2, groups=1, workers=1)
+    assert sorted(pol.resets[:2]) == [[0, 1], [2, 3]]
+    assert all(set(r) <= {0, 1} or set(r) <= {2, 3} for r in pol.resets)
+    assert sum(len(r) for r in pol.resets) == 2 * 7      # one reset per episode (no padding: 7 > 2)
 
 
 def test_random_policy_runs_without_checkpoint(tmp_path):

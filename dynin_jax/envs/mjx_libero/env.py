@@ -197,6 +197,30 @@ class Env:
                                   q_null=state.ro.qpos[:, self.index.arm_qpos])
         return state
 
+    def reset_slots(self, state: EnvState, keys, init_ids, mask) -> EnvState:
+        """Restarts the envs where mask (bool[N]) is set, keeping the others' state as it is.
+
+        keys/init_ids as in `reset`, one per env (the rows outside the mask are not used, but must be valid).
+        Row j of the result is row j of `reset(keys, init_ids)` where mask[j], else row j of `state`: physics,
+        readout (so renders and predicates see the fresh scene), gripper, t/done/success, init_id and the
+        perturbation draws. Static shapes: the whole batch is reset and merged (numpy on the C backend,
+        one jitted jnp.where over the pytree on MJX), so the cost is that of one `reset`."""
+        mask = np.asarray(mask, bool).reshape(-1)
+        if mask.shape != (self.num_envs,):
+            raise ValueError(f"mask must be bool[{self.num_envs}], got shape {mask.shape}")
+        if not mask.any():
+            return state
+        fresh = self.reset(keys, init_ids=init_ids)
+        if mask.all():
+            return fresh
+        if self.cfg.backend == "c":
+            return xpl.merge_rows(mask, fresh, state)
+        if getattr(self, "_mjx_merge", None) is None:
+            self._mjx_merge = jax.jit(xpl.merge_rows)
+        pert = None if fresh.pert is None else xpl.merge_rows(mask, fresh.pert, state.pert)  # host draws
+        merged = self._mjx_merge(jnp.asarray(mask), fresh.replace(pert=None), state.replace(pert=None))
+        return merged.replace(pert=pert)
+
     # -- stepping -------------------------------------------------------------------------------------
     def _check_actions(self, actions):
         shape = getattr(actions, "shape", None)

@@ -14,6 +14,18 @@ def namespace(*arrays):
     return np
 
 
+def merge_rows(mask, new, old):
+    """Pytree of [N, ...] arrays (numpy or jax, also under jit): row j from `new` where mask[j] (bool[N]),
+    else from `old`."""
+    import jax
+
+    def pick(a, b):
+        x = namespace(a, b, mask)
+        m = x.asarray(mask)
+        return x.where(m.reshape(m.shape + (1,) * (x.ndim(a) - 1)), a, b)
+    return jax.tree.map(pick, new, old)
+
+
 def cross(xp, a, b):
     return xp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
                      a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
