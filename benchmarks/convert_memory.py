@@ -6,10 +6,15 @@
   # 8b in separate calls (each stage is one process; files stay in --workdir):
   python benchmarks/convert_memory.py --preset 8b --workdir W --stages create
   python benchmarks/convert_memory.py --preset 8b --workdir W --stages export,import
+  # the import alone, from random safetensors written tensor by tensor (8b create needs ~25 GB):
+  python benchmarks/convert_memory.py --preset 8b --param-dtype bfloat16 --workdir W --stages hf,import
 
 Stages, each in its own process so its peak RSS (`ru_maxrss`) is its own:
   create  random weights (numpy, std 0.02) saved with the trainer's Checkpointer (not measured
           as a converter; printed for reference)
+  hf      random weights (std 0.02, norms 1) written straight to `--workdir/hf` as `--dtype`
+          safetensors shards + config.json, one row block at a time (the import's input without
+          create and export; printed for reference)
   export  `to_torch.export_checkpoint` (checkpoint -> sharded safetensors); its peak follows the
           largest storage chunk (Orbax caps chunks at 2 GiB; `--chunk-mb` saves smaller ones to
           show the scaling on a small machine)
@@ -18,7 +23,8 @@ One JSON line per stage: peak and baseline RSS (after imports, before work) in G
 sizes that bound the streaming design: model bytes, the largest stacked leaf (what the exporter
 holds) and the largest exported tensor. Disk: checkpoint + export + import; the checkpoint is
 deleted after the export unless --keep (8b fp32: 32.5 GB + 16.2 GB bf16 export + 32.5 GB).
-The importer builds the whole params tree (Orbax saves one tree), so its peak is ~ the model.
+The importer builds and writes one leaf at a time, so its peak follows the largest leaf, not the
+model.
 """
 
 from __future__ import annotations
@@ -114,6 +120,40 @@ def stage_create(args) -> dict:
     return {"baseline_rss_gb": base, "seconds": time.time() - t}
 
 
+def stage_hf(args) -> dict:
+    """Random weights written straight to a Hugging Face directory (`--workdir/hf`), tensor by
+    tensor: the import's input without the create and export stages (8b create needs ~25 GB)."""
+    import ml_dtypes
+    import numpy as np
+
+    from dynin_jax.convert import hf_config, keymap, weights_io
+
+    cfg, space = _model_config(args)
+    base = _rss_gb()
+    t = time.time()
+    dt = np.dtype(ml_dtypes.bfloat16) if args.dtype == "bf16" else np.dtype(np.float32)
+    out = os.path.join(args.workdir, "hf")
+    shutil.rmtree(out, ignore_errors=True)
+    os.makedirs(out)
+    specs = keymap.tensor_specs(cfg)
+    writer = weights_io.ShardedSafetensorsWriter(out, [(s.key, s.shape, dt) for s in specs],
+                                                 weights_io.parse_size(args.shard_size))
+    rng = np.random.default_rng(0)
+    for s in specs:
+        if len(s.shape) == 1:  # norm scales
+            writer.write(s.key, np.ones(s.shape, dt))
+            continue
+        for lo in range(0, s.shape[0], 8192):  # row blocks bound the fp32 temporaries
+            hi = min(lo + 8192, s.shape[0])
+            block = rng.standard_normal((hi - lo,) + s.shape[1:], dtype=np.float32) * np.float32(cfg.init_std)
+            writer.write_block(s.key, (lo,) + (0,) * (len(s.shape) - 1), block.astype(dt))
+    index = writer.close()
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump(hf_config.llada_config(cfg, space, torch_dtype=hf_config.TORCH_DTYPES[args.dtype]), f)
+    return {"baseline_rss_gb": base, "seconds": time.time() - t, "num_shards": len(writer.files),
+            "total_size_gb": index["metadata"]["total_size"] / GB}
+
+
 def stage_export(args) -> dict:
     from dynin_jax.convert import to_torch
 
@@ -136,7 +176,7 @@ def stage_import(args) -> dict:
     return {"baseline_rss_gb": base, "seconds": time.time() - t}
 
 
-STAGES = {"create": stage_create, "export": stage_export, "import": stage_import}
+STAGES = {"create": stage_create, "hf": stage_hf, "export": stage_export, "import": stage_import}
 
 
 def child(args) -> None:

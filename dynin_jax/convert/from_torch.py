@@ -13,18 +13,22 @@ with one error listing them all; known optional extras (`video_token_merger.*`) 
 skipped. A source vocabulary of 126464 (plain LLaDA), 134656 (MMaDA) or 138752 (Dynin-Omni) rows
 is grown to the token space (139520) by `rows.append_token_rows` in both `wte` and the head
 (SPEC §2). Output: step `--step` (default 0) with items `params` and `meta` (no optimizer state).
+The import streams: each params leaf is built from its source tensors and written before the next
+one is built (`orbax_io.write_checkpoint`), so host memory follows the largest leaf (8b bf16: one
+3.2 GB stacked kernel), not the model; a failed import leaves no step behind.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import importlib
 import json
 import logging
 import os
 import sys
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import numpy as np
@@ -122,35 +126,49 @@ def check_tensors(src: weights_io.WeightSource, cfg: ModelConfig, space: TokenSp
     return v_src, skipped
 
 
-def load_params(src: weights_io.WeightSource, cfg: ModelConfig, space: TokenSpace, v_src: int, *,
-                tied: bool, seed: int, noise_scale: float) -> dict[str, np.ndarray]:
-    """param path -> array in the model's layout and param dtype, rows appended to `space.total`.
+def leaf_builders(src: weights_io.WeightSource, cfg: ModelConfig, space: TokenSpace, v_src: int, *,
+                  tied: bool, seed: int, noise_scale: float) -> dict[str, Callable[[], np.ndarray]]:
+    """param path -> function that returns that leaf in the model's layout and param dtype (rows
+    appended to `space.total`).
 
-    Every output array is allocated once and filled tensor by tensor (embedding rows block by
-    block), so host memory is the params plus one source tensor.
+    A call reads only its own source tensors (the embedding and head rows block by block) into
+    one freshly allocated array, so a caller that builds, writes and drops leaves in turn holds
+    one leaf plus one source tensor.
     """
     dt = np.dtype(DTYPES[cfg.param_dtype])
     raw = {keymap.normalize_key(k): k for k in src.entries}
-    out: dict[str, np.ndarray] = {}
     shapes = keymap.layer_torch_shapes(cfg)
-    for name in LAYER_PARAMS:
+
+    def stacked(name: str) -> np.ndarray:  # [L, in, out] kernels, [L, D] norm scales
         t_shape = shapes[name]
-        stacked = np.empty((cfg.n_layers,) + t_shape[::-1], dt)
+        out = np.empty((cfg.n_layers,) + t_shape[::-1], dt)
         for i in range(cfg.n_layers):
             w = src.get(raw[keymap.layer_key(name, i)])
-            stacked[i] = w.T if len(t_shape) == 2 else w
-        out[keymap.LAYER_PATHS[name]] = stacked
-    out["ln_f/scale"] = np.asarray(src.get(raw[keymap.LN_F]), dt)
-    wte = np.empty((space.total, cfg.d_model), dt)
-    head = np.empty((cfg.d_model, space.total), dt)  # our [D, V] kernel; head.T is its rows view
-    for rows_view, key, stream in ((wte, keymap.WTE, 0), (head.T, keymap.WTE if tied else keymap.HEAD, 1)):
+            out[i] = w.T if len(t_shape) == 2 else w
+        return out
+
+    def vocab_rows(key: str, stream: int, kernel: bool) -> np.ndarray:  # wte [V, D] or head [D, V]
+        out = np.empty((cfg.d_model, space.total) if kernel else (space.total, cfg.d_model), dt)
+        rows_view = out.T if kernel else out
         for lo in range(0, v_src, _ROW_BLOCK):
             hi = min(lo + _ROW_BLOCK, v_src)
             rows_view[lo:hi] = src.get_rows(raw[key], lo, hi)
         if v_src < space.total:
             rows.fill_new_rows(rows_view, v_src, seed=seed, stream=stream, noise_scale=noise_scale)
-    out["wte/embedding"], out["head/kernel"] = wte, head
-    return out
+        return out
+
+    builders = {keymap.LAYER_PATHS[name]: functools.partial(stacked, name) for name in LAYER_PARAMS}
+    builders["ln_f/scale"] = lambda: np.asarray(src.get(raw[keymap.LN_F]), dt)
+    builders["wte/embedding"] = functools.partial(vocab_rows, keymap.WTE, 0, False)
+    builders["head/kernel"] = functools.partial(vocab_rows, keymap.WTE if tied else keymap.HEAD, 1, True)
+    return builders
+
+
+def load_params(src: weights_io.WeightSource, cfg: ModelConfig, space: TokenSpace, v_src: int, *,
+                tied: bool, seed: int, noise_scale: float) -> dict[str, np.ndarray]:
+    """Every leaf of `leaf_builders` in memory at once (the whole model; the import streams)."""
+    return {k: build() for k, build in leaf_builders(src, cfg, space, v_src, tied=tied, seed=seed,
+                                                     noise_scale=noise_scale).items()}
 
 
 def _import_vision(hf_dir: str, out: str) -> dict[str, Any]:
@@ -181,21 +199,20 @@ def import_checkpoint(hf_dir: str, out_ckpt: str, *, token_space: str | None = N
         if skipped:
             log.warning("skipping %d optional tensor(s) the backbone does not use: %s", len(skipped),
                         sorted({k.split(".")[0] + ".*" for k in skipped}))
-        params = load_params(src, cfg, space, v_src, tied=tied, seed=seed, noise_scale=noise_scale)
+        meta = {"step": int(step), "micro_step": 0, "config": _optional_json(hf_dir, "train_config.json"),
+                "token_space": space.to_dict(), "model_config": dataclasses.asdict(cfg),
+                "action_stats": _optional_json(hf_dir, "action_stats.json"),
+                "import": {"source": hf_dir, "files": src.files, "source_vocab": int(v_src),
+                           "appended_rows": [int(v_src), space.total], "noise_scale": float(noise_scale),
+                           "seed": int(seed), "weight_tying": tied, "skipped": skipped,
+                           "tokenizer": (os.path.join(hf_dir, "tokenizer.json")
+                                         if os.path.exists(os.path.join(hf_dir, "tokenizer.json")) else None)},
+                "versions": {"jax": jax.__version__}}
+        builders = leaf_builders(src, cfg, space, v_src, tied=tied, seed=seed, noise_scale=noise_scale)
+        where = orbax_io.write_checkpoint(out_ckpt, step, cfg, builders, meta)
     finally:
         src.close()
-    action_stats = _optional_json(hf_dir, "action_stats.json")
-    meta = {"step": int(step), "micro_step": 0, "config": _optional_json(hf_dir, "train_config.json"),
-            "token_space": space.to_dict(), "model_config": dataclasses.asdict(cfg),
-            "action_stats": action_stats,
-            "import": {"source": hf_dir, "files": src.files, "source_vocab": int(v_src),
-                       "appended_rows": [int(v_src), space.total], "noise_scale": float(noise_scale),
-                       "seed": int(seed), "weight_tying": tied, "skipped": skipped,
-                       "tokenizer": (os.path.join(hf_dir, "tokenizer.json")
-                                     if os.path.exists(os.path.join(hf_dir, "tokenizer.json")) else None)},
-            "versions": {"jax": jax.__version__}}
-    num_params = int(sum(a.size for a in params.values()))
-    where = orbax_io.write_checkpoint(out_ckpt, step, cfg, params, meta)
+    num_params = int(sum(np.prod(s) for s, _ in orbax_io.expected_shapes(cfg).values()))
     return {"out": where, "step": int(step), "source_vocab": int(v_src), "vocab": space.total,
             "appended_rows": space.total - int(v_src), "skipped": skipped, "param_dtype": cfg.param_dtype,
             "num_params": num_params}

@@ -11,15 +11,21 @@ TensorStore's decode buffer), not the leaf. Orbax caps a chunk at 2 GiB on local
 sharded save writes one chunk per shard), so an 8B export never holds more than ~2 x 2 GiB of
 source data. If the arrays cannot be opened that way (another Orbax layout), the whole leaf is
 restored through Orbax's partial restore instead: same values, one leaf of memory.
+
+`write_checkpoint` (the import) streams the other way: each leaf is built and written before the
+next one is built, so host memory holds one leaf, not the model.
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import glob
 import itertools
 import math
 import os
-from typing import Any, Iterator
+import shutil
+from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
@@ -31,6 +37,11 @@ from dynin_jax.convert.errors import ConversionError
 from dynin_jax.model.config import ModelConfig
 from dynin_jax.tokens import TokenSpace
 from dynin_jax.train.checkpoint import Checkpointer, check_step_complete, resolve_weights_path
+
+_TMP_SUFFIX = ".orbax-checkpoint-tmp"  # Orbax's name for a step directory still being written
+# Storage chunk cap of imported leaves (Orbax's own is 2 GiB). The import writes one chunk at a time,
+# so this bounds its write buffers (8b bf16 import peak: 4.0 GB with 256 MiB chunks, 7.6 GB with 2 GiB).
+_CHUNK_BYTES = 256 * 2**20
 
 
 def _key_names(path) -> tuple[str, ...]:
@@ -98,6 +109,16 @@ def expected_shapes(cfg: ModelConfig) -> dict[str, tuple[tuple[int, ...], np.dty
     return {param_path(_key_names(p)): (tuple(x.shape), np.dtype(x.dtype)) for p, x in flat}
 
 
+def chunk_regions(t) -> Iterator[tuple[slice, ...]]:
+    """Regions of the TensorStore `t`, one per storage chunk, covering it once in C order."""
+    shape = tuple(t.shape)
+    layout = t.chunk_layout
+    chunk = (layout.read_chunk.shape or layout.write_chunk.shape) if layout is not None else None
+    chunk = tuple(int(c) if c else n for c, n in zip(chunk, shape)) if chunk else shape
+    for cell in itertools.product(*[range(math.ceil(n / c)) for n, c in zip(shape, chunk)]):
+        yield tuple(slice(i * c, min((i + 1) * c, n)) for i, c, n in zip(cell, chunk, shape))
+
+
 class ParamReader:
     """Reads the params item of `<directory>/<step>` one leaf at a time (numpy arrays).
 
@@ -157,13 +178,7 @@ class ParamReader:
             arr = self.read(path)
             yield tuple(slice(0, n) for n in arr.shape), arr
             return
-        shape = tuple(t.shape)
-        layout = t.chunk_layout
-        chunk = (layout.read_chunk.shape or layout.write_chunk.shape) if layout is not None else None
-        chunk = tuple(int(c) if c else n for c, n in zip(chunk, shape)) if chunk else shape
-        grid = [range(math.ceil(n / c)) for n, c in zip(shape, chunk)]
-        for cell in itertools.product(*grid):
-            region = tuple(slice(i * c, min((i + 1) * c, n)) for i, c, n in zip(cell, chunk, shape))
+        for region in chunk_regions(t):
             try:
                 values = t[region].read().result()
             except Exception as e:
@@ -190,44 +205,108 @@ class ParamReader:
         return arr
 
 
-def _host_device():
-    """The CPU device (the params stay in host memory on a GPU machine too), else the default."""
-    try:
-        return jax.devices("cpu")[0]
-    except RuntimeError:  # JAX_PLATFORMS excludes cpu
-        return jax.devices()[0]
+@dataclasses.dataclass(frozen=True)
+class _Deferred:
+    """A params leaf that exists only while Orbax writes it: `build()` returns it."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    build: Callable[[], np.ndarray]
 
 
-def write_checkpoint(out_dir: str, step: int, cfg: ModelConfig, arrays: dict[str, np.ndarray],
-                     meta: dict[str, Any]) -> str:
-    """Saves `arrays` (param path -> array in the model's shape and param dtype) as the params item
-    and `meta` as the meta item of step `step` under `out_dir`. Orbax writes the step under a
-    temporary name and renames it when complete. Returns the step directory.
+class _OneLeafAtATime(ocp.type_handlers.NumpyHandler):
+    """Writes `_Deferred` leaves in turn: each is built, written and dropped before the next is
+    built, so host memory holds one leaf (plus TensorStore's encode buffers), never the tree.
 
-    Takes ownership of `arrays`: it is emptied as each leaf moves into a jax.Array, so the params
-    exist once in memory (Orbax saves jax.Arrays with one host copy less than numpy arrays).
+    On disk a leaf is what NumpyHandler writes for a numpy array (typestr 'np.ndarray'); only
+    the scheduling differs (NumpyHandler copies every leaf up front and writes them all at once).
     """
-    _, abstract = model_lib.abstract_params(cfg)
 
-    def leaf(p, x):
-        name = param_path(_key_names(p))
-        a = arrays.pop(name)
-        if tuple(a.shape) != tuple(x.shape) or np.dtype(a.dtype) != np.dtype(x.dtype):
-            raise ValueError(f"write_checkpoint: {name} is {a.dtype}{tuple(a.shape)}, the model expects "
-                             f"{np.dtype(x.dtype)}{tuple(x.shape)}")
-        return jax.device_put(a, _host_device())
+    def __init__(self):
+        super().__init__(deepcopy_host_arrays=False)  # the built array is ours alone: no copy
 
-    state = jax.tree_util.tree_map_with_path(leaf, abstract)
-    out_dir = os.path.abspath(out_dir)
-    mngr = ocp.CheckpointManager(out_dir, options=ocp.CheckpointManagerOptions(create=True))
+    async def serialize(self, values, infos, args=None):
+        args = args or [ocp.SaveArgs()] * len(values)
+        return [ocp.future.CommitFutureAwaitingContractedSignals(self._write_in_turn(values, infos, args),
+                                                                 name="one_leaf_at_a_time")]
+
+    async def _open_and_write(self, value: np.ndarray, tspec: dict, ts_context) -> None:
+        # NumpyHandler writes the whole array in one call; TensorStore then encodes and buffers all
+        # of its chunks at once (8b: +5.7 GB resident for a 3.2 GB leaf of two 1.6 GB chunks).
+        # One chunk at a time bounds that by one chunk (`_CHUNK_BYTES`).
+        t = await ts.open(ts.Spec(tspec), create=True, open=True, context=ts_context)
+        for region in chunk_regions(t):
+            await t[region].write(value[region], can_reference_source_data_indefinitely=True)
+            _release_freed_heap()
+
+    async def _write_in_turn(self, values, infos, args) -> None:
+        for leaf, info, arg in zip(values, infos, args):
+            array = leaf.build()
+            if tuple(array.shape) != leaf.shape or np.dtype(array.dtype) != leaf.dtype:
+                raise ValueError(f"write_checkpoint: {leaf.name} is {array.dtype}{tuple(array.shape)}, the model "
+                                 f"expects {leaf.dtype}{leaf.shape}")
+            await self._background_serialize([array], [info], [arg])
+            del array  # before the next leaf is built
+
+
+def _release_freed_heap() -> None:
+    """Hands freed heap memory back to the OS (glibc's malloc_trim; a no-op elsewhere).
+
+    TensorStore frees its encode buffers after each write, but glibc keeps the pages in its
+    per-thread arenas: without this, resident memory grew by ~40% of the bytes written (1b bf16
+    import, whole-leaf writes: peak 2.0 GB instead of 1.3 GB).
+    """
     try:
-        if step in mngr.all_steps():
-            raise ConversionError("cannot write checkpoint", f"{out_dir}/{step} already exists")
-        mngr.save(step, args=ocp.args.Composite(params=ocp.args.StandardSave(state),
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def write_checkpoint(out_dir: str, step: int, cfg: ModelConfig,
+                     leaves: dict[str, Callable[[], np.ndarray]], meta: dict[str, Any]) -> str:
+    """Saves the params item (param path -> function returning that leaf in the model's shape and
+    param dtype) and `meta` as the meta item of step `step` under `out_dir`; returns the step dir.
+
+    Leaves are built one at a time while they are written (`_OneLeafAtATime`), so host memory
+    holds the largest leaf, not the model. They are stored as numpy arrays (no `_sharding` entry),
+    so a restore names its target shardings, as `Checkpointer.restore`'s callers do (without
+    them Orbax returns numpy arrays). Orbax writes the step under a temporary name and renames
+    it when complete; on any error the temporary step (and `out_dir`, if this call made it) is
+    removed, so nothing is left that a restore would trust or a retry would trip over.
+    """
+    want = expected_shapes(cfg)
+    if sorted(leaves) != sorted(want):
+        raise ValueError(f"write_checkpoint: leaves {sorted(set(leaves) ^ set(want))} are missing or unexpected")
+
+    def deferred(p, _):
+        name = param_path(_key_names(p))
+        return _Deferred(name, want[name][0], want[name][1], leaves[name])
+
+    state = jax.tree_util.tree_map_with_path(deferred, model_lib.abstract_params(cfg)[1])
+    out_dir = os.path.abspath(out_dir)
+    if os.path.exists(os.path.join(out_dir, str(step))):
+        raise ConversionError("cannot write checkpoint", f"{out_dir}/{step} already exists")
+    made_dir = not os.path.exists(out_dir)
+    registry = ocp.type_handlers.create_type_handler_registry((_Deferred, _OneLeafAtATime()))
+    mngr = ocp.CheckpointManager(
+        out_dir, item_handlers={"params": ocp.PyTreeCheckpointHandler(type_handler_registry=registry),
+                                "meta": ocp.JsonCheckpointHandler()},
+        options=ocp.CheckpointManagerOptions(create=True, enable_async_checkpointing=False))
+    try:
+        save_args = jax.tree.map(lambda _: ocp.SaveArgs(chunk_byte_size=_CHUNK_BYTES), state)
+        mngr.save(step, args=ocp.args.Composite(params=ocp.args.PyTreeSave(state, save_args=save_args),
                                                 meta=ocp.args.JsonSave(meta)))
         mngr.wait_until_finished()
-    finally:
+    except BaseException:
         mngr.close()
+        if made_dir:
+            shutil.rmtree(out_dir, ignore_errors=True)
+        else:
+            for tmp in glob.glob(os.path.join(glob.escape(out_dir), f"{step}{_TMP_SUFFIX}*")):
+                shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    mngr.close()
     return os.path.join(out_dir, str(step))
 
 

@@ -3,6 +3,7 @@ errors for damaged or mismatched inputs (each listing every problem)."""
 
 import json
 import os
+import weakref
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import pytest
 from convert_fixtures import (ACTION_STATS, flat_params, llada_config_json, load_stage1_tiny, make_checkpoint,
                               torch_state, write_hf_dir)
 from dynin_jax import model as model_lib
-from dynin_jax.convert import from_torch, orbax_io, rows, to_torch
+from dynin_jax.convert import from_torch, orbax_io, rows, to_torch, weights_io
 from dynin_jax.convert.errors import ConversionError
 from dynin_jax.tokens import TokenSpace
 
@@ -42,6 +43,105 @@ def test_export_import_round_trip_is_bit_exact(tiny):
     assert meta["token_space"] == SPACE.to_dict() and meta["action_stats"] == ACTION_STATS
     assert meta["model_config"] == orbax_io.model_config_dict(cfg)
     assert meta["config"] == {"data": {"text_tokenizer": "byte"}} and meta["step"] == 0
+
+
+@pytest.mark.parametrize("chunk_bytes", [None, 40_000])
+def test_streamed_import_equals_the_in_memory_leaves_built_one_at_a_time(tiny, tmp_path, monkeypatch,
+                                                                         chunk_bytes):
+    """The import writes each leaf as it is built; no earlier leaf is alive when the next is built.
+    With small storage chunks every kernel is written chunk by chunk and reads back the same."""
+    _, cfg, p = tiny
+    if chunk_bytes:
+        monkeypatch.setattr(orbax_io, "_CHUNK_BYTES", chunk_bytes)
+    hf = str(tmp_path / "hf")
+    write_hf_dir(hf, torch_state(cfg, p, vocab=SPACE.text_size), llada_config_json(cfg, SPACE.text_size))
+    src = weights_io.WeightSource(hf)
+    in_memory = from_torch.load_params(src, cfg, SPACE, SPACE.text_size, tied=False, seed=0,
+                                       noise_scale=rows.NOISE_SCALE)
+    built, alive_at_build = [], []
+    real_builders = from_torch.leaf_builders
+
+    def tracked(*args, **kw):
+        def wrap(build):
+            def run():
+                alive_at_build.append(sum(r() is not None for r in built))
+                out = build()
+                built.append(weakref.ref(out))
+                return out
+            return run
+        return {k: wrap(b) for k, b in real_builders(*args, **kw).items()}
+
+    monkeypatch.setattr(from_torch, "leaf_builders", tracked)
+    from_torch.import_checkpoint(hf, str(tmp_path / "out"), token_space="tiny")
+    assert len(built) == len(in_memory) and max(alive_at_build) == 0
+    back, _ = _read_back(str(tmp_path / "out"), cfg)
+    assert sorted(back) == sorted(in_memory)
+    for k, want in in_memory.items():
+        assert back[k].dtype == want.dtype and np.array_equal(back[k], want), k
+    assert os.listdir(tmp_path / "out") == ["0"]  # no temporary or staging files left
+    reader = orbax_io.ParamReader(str(tmp_path / "out"), 0, cfg)
+    n_chunks = len(list(orbax_io.chunk_regions(reader._open_direct("blocks/ff_out/kernel"))))
+    assert (n_chunks == 1) if chunk_bytes is None else (n_chunks > 1)  # a 786 KB leaf
+    exported = {}
+    for k in in_memory:  # and the exporter's chunk-by-chunk read assembles the same leaves
+        exported[k] = np.empty_like(in_memory[k])
+        for region, values in reader.chunks(k):
+            exported[k][region] = values
+        assert np.array_equal(exported[k], in_memory[k]), k
+
+
+def _fail_mid_write(kind: str, monkeypatch) -> type:
+    """Makes the import fail after some leaves are written; returns the exception type to expect."""
+    if kind == "read":  # a shard that became unreadable after the up-front check
+        real_get = weights_io.WeightSource.get
+
+        def get(self, key):
+            if key == "model.transformer.blocks.2.up_proj.weight":
+                raise ConversionError(f"cannot read {key}", "the file ended early")
+            return real_get(self, key)
+
+        monkeypatch.setattr(weights_io.WeightSource, "get", get)
+        return ConversionError
+    if kind == "shape":  # a leaf built with the wrong shape
+        real_builders = from_torch.leaf_builders
+
+        def builders(*args, **kw):
+            out = real_builders(*args, **kw)
+            build = out["blocks/up_proj/kernel"]
+            out["blocks/up_proj/kernel"] = lambda: build()[..., :-1]
+            return out
+
+        monkeypatch.setattr(from_torch, "leaf_builders", builders)
+        return ValueError
+    real_write = orbax_io._OneLeafAtATime._background_serialize  # "write": the storage write fails
+
+    async def write(self, values, infos, args):
+        if "ff_out" in infos[0].name:  # the fourth leaf in Orbax's (sorted) order
+            raise OSError("injected: no space left on device")
+        return await real_write(self, values, infos, args)
+
+    monkeypatch.setattr(orbax_io._OneLeafAtATime, "_background_serialize", write)
+    return OSError
+
+
+@pytest.mark.parametrize("kind", ["read", "shape", "write"])
+def test_failure_mid_write_leaves_no_step_and_no_temporary_files(tiny, tmp_path, monkeypatch, kind):
+    from dynin_jax.train.checkpoint import Checkpointer, resolve_weights_path
+
+    _, cfg, p = tiny
+    hf, out, fresh = str(tmp_path / "hf"), str(tmp_path / "out"), str(tmp_path / "fresh")
+    write_hf_dir(hf, torch_state(cfg, p), llada_config_json(cfg, 800))
+    from_torch.import_checkpoint(hf, out, token_space="tiny")
+    error = _fail_mid_write(kind, monkeypatch)
+    with pytest.raises(error, match="ended early|the model expects|injected"):
+        from_torch.import_checkpoint(hf, out, token_space="tiny", step=1)
+    assert os.listdir(out) == ["0"] and resolve_weights_path(out) == (os.path.abspath(out), 0)
+    ck = Checkpointer(out, keep=10**6)
+    assert ck.all_steps() == [0]
+    ck.close()
+    with pytest.raises(error):
+        from_torch.import_checkpoint(hf, fresh, token_space="tiny")
+    assert not os.path.exists(fresh)  # made by the failed call: removed with it
 
 
 def test_trainer_loads_the_imported_weights(tiny, tmp_path):
