@@ -117,6 +117,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--worker-kind", default="thread", choices=("thread", "process"))
     ap.add_argument("--backend", default="c")
+    ap.add_argument("--impl", default="jax", help="--backend mjx: jax | warp (MJX-Warp physics + batch renderer)")
     ap.add_argument("--execute-steps", type=int)
     ap.add_argument("--composition")
     ap.add_argument("--decode")
@@ -147,7 +148,7 @@ def main(argv=None) -> int:
     cfg = EvalConfig(out=out, policy=kind, suites=read_json_list(args.suites, "suites"),
                      tasks=read_json_list(args.tasks, "tasks", int), episodes=args.episodes, num_envs=args.num_envs,
                      envs_per_task=args.envs_per_task, groups=args.groups, workers=args.workers,
-                     worker_kind=args.worker_kind, backend=args.backend, execute_steps=args.execute_steps,
+                     worker_kind=args.worker_kind, backend=args.backend, impl=args.impl, execute_steps=args.execute_steps,
                      image_size=args.image_size if policy is None else None, overwrite=True, progress=False,
                      **pol_flags)
     if kind == "checkpoint" and policy is None:

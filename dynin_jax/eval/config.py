@@ -22,7 +22,7 @@ DEFAULT_ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal
 NUM_INIT_STATES = 50
 # Fields that change what an episode does: a stored task result is reused only when they all match.
 RESULT_FIELDS = ("env", "policy", "checkpoint", "composition", "decode", "schedule", "block", "tau", "controller",
-                 "execute_steps", "episodes", "backend", "image_size", "seed", "source")
+                 "execute_steps", "episodes", "backend", "impl", "image_size", "seed", "source")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +54,7 @@ class EvalConfig:
     workers: int = 1                      # env workers (each owns whole lanes: renderer thread affinity)
     worker_kind: str = "thread"           # 'thread' | 'process' (true parallel C MuJoCo)
     backend: str = "c"
+    impl: str = "jax"                     # MJX implementation (backend mjx): jax | warp (GPU batch renderer)
     image_size: int | None = None         # None = the checkpoint's data.image_size (128 without one)
     videos: int = 0                       # first N successes and N failures per task
     video_fps: int = 20
@@ -269,6 +270,10 @@ def validate(cfg: EvalConfig) -> None:
         raise ValueError(f"--worker-kind must be one of {WORKER_KINDS}, got {cfg.worker_kind!r}")
     if cfg.backend not in ("c", "mjx"):
         raise ValueError(f"--backend must be 'c' or 'mjx', got {cfg.backend!r}")
+    if cfg.impl not in ("jax", "warp"):
+        raise ValueError(f"--impl must be 'jax' or 'warp', got {cfg.impl!r}")
+    if cfg.impl == "warp" and cfg.backend != "mjx":
+        raise ValueError("--impl warp is an MJX implementation: use it with --backend mjx")
     if cfg.videos < 0:
         raise ValueError(f"--videos must be >= 0, got {cfg.videos}")
     if cfg.image_size is not None:

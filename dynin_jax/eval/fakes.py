@@ -46,7 +46,7 @@ class FakeTask:
 
 class FakeEnv:
     def __init__(self, task_name: str, num_envs: int, *, cameras=(), image_size=16, max_steps=12,
-                 step_sleep_s=0.0, perturb=None, backend="c"):
+                 step_sleep_s=0.0, perturb=None, backend="c", impl="jax"):
         suite, idx = task_name.split("/")
         self.task = FakeTask(suite, int(idx), f"fake_{suite}_{idx}", f"fake task {idx} of {suite}")
         self.instruction = self.task.instruction

@@ -42,6 +42,7 @@ class RunSpec:
     lane_size: int
     episodes: int
     backend: str = "c"
+    impl: str = "jax"
     image_size: int = 128
     needs_images: bool = False       # remote policies see agentview images
     local_agent: str | None = None   # 'expert' | 'random' (closed loop) or None (remote policy)
@@ -91,6 +92,8 @@ class Lane:
     def _begin_unit(self, unit):
         s = self.spec
         kw: dict[str, Any] = {"backend": s.backend}
+        if s.backend == "mjx":
+            kw["impl"] = s.impl
         if s.needs_images or s.videos > 0:
             kw.update(cameras=(CAMERA,), image_size=s.image_size)
         if unit.condition.perturb:

@@ -40,12 +40,18 @@ class DefaultEnvFactory:
         return mjx_libero.make(task_name, num_envs=num_envs, **kw)
 
     def check(self, cfg: EvalConfig, conds) -> None:
-        if any(c.perturb for c in conds):
-            import dataclasses
-
-            from dynin_jax.envs.mjx_libero.env import EnvConfig
-            if "perturb" not in {f.name for f in dataclasses.fields(EnvConfig)}:
-                raise ValueError("--perturb: mjx_libero.make(..., perturb=) is not available in this checkout")
+        """Rejects before any env is built what an env would only reject when its lane starts."""
+        if cfg.impl != "warp":
+            return
+        import importlib.util
+        if importlib.util.find_spec("warp") is None:
+            raise ValueError("--impl warp needs warp-lang (pip install 'mujoco-mjx[warp]'; CUDA GPU for speed)")
+        from dynin_jax.envs.mjx_libero import perturb
+        visual = sorted({f for c in conds if c.perturb for f in ("camera", "light", "background")
+                         if getattr(perturb.parse_perturb(c.perturb), f)})
+        if visual:
+            raise ValueError(f"--perturb families {visual} are applied by the CPU renderer only; the MJX-Warp "
+                             f"renderer of --impl warp cannot show them (use --backend c)")
 
 
 def _unit_instructions(units) -> dict:
@@ -191,7 +197,7 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
         raise SetupError(str(e)) from e
     lsize = config_lib.lane_size(cfg)
     num_lanes = max(1, min(cfg.num_envs // lsize, len(pending) or 1))
-    spec = RunSpec(env_factory=env_factory, lane_size=lsize, episodes=cfg.episodes, backend=cfg.backend,
+    spec = RunSpec(env_factory=env_factory, lane_size=lsize, episodes=cfg.episodes, backend=cfg.backend, impl=cfg.impl,
                    image_size=int(image_size), needs_images=remote, local_agent=None if remote else cfg.policy,
                    execute_steps=execute_steps, seed=cfg.seed, videos=cfg.videos,
                    video_dir=os.path.join(cfg.out, "videos"), video_fps=cfg.video_fps)

@@ -43,6 +43,8 @@ def base(tmp_path, **kw):
     (dict(worker_kind="fiber"), r"--worker-kind"),
     (dict(backend="mjx", worker_kind="process"), r"--worker-kind process runs C MuJoCo"),
     (dict(image_size=1000), r"image_size 1000x1000"),
+    (dict(impl="taichi"), r"--impl must be 'jax' or 'warp'"),
+    (dict(impl="warp"), r"--impl warp is an MJX implementation"),
 ])
 def test_bad_flags_fail_before_rollout(tmp_path, kw, match):
     env = NoEnv()
@@ -50,6 +52,24 @@ def test_bad_flags_fail_before_rollout(tmp_path, kw, match):
         run_evaluation(base(tmp_path, **kw), env_factory=env)
     assert env.calls == 0
     assert not os.path.exists(tmp_path / "o" / "tasks")
+
+
+def test_default_env_factory_checks_warp_before_any_env(tmp_path, monkeypatch):
+    import importlib.util
+
+    from dynin_jax.eval import config as config_lib
+    from dynin_jax.eval.runner import DefaultEnvFactory
+    real = importlib.util.find_spec
+    cfg = base(tmp_path, backend="mjx", impl="warp", perturb="light=1,noise=2")
+    conds = config_lib.conditions(cfg)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "warp" else real(n, *a))
+    with pytest.raises(ValueError, match=r"--impl warp needs warp-lang"):
+        DefaultEnvFactory().check(cfg, conds)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: object() if n == "warp" else real(n, *a))
+    with pytest.raises(ValueError, match=r"families \['light'\] are applied by the CPU renderer only"):
+        DefaultEnvFactory().check(cfg, conds)
+    DefaultEnvFactory().check(cfg.replace(perturb="noise=2,robot=1"), config_lib.conditions(cfg.replace(perturb="noise=2,robot=1")))
+    DefaultEnvFactory().check(cfg.replace(impl="jax"), conds)   # the CPU renderer shows every family
 
 
 @pytest.mark.parametrize("kw, match", [

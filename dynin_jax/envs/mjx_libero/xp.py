@@ -16,10 +16,13 @@ def namespace(*arrays):
 
 def merge_rows(mask, new, old):
     """Pytree of [N, ...] arrays (numpy or jax, also under jit): row j from `new` where mask[j] (bool[N]),
-    else from `old`."""
+    else from `old`. Leaves without the leading N axis (MJX-Warp's shared buffers) are taken from `old`."""
     import jax
+    n = np.shape(mask)[0]
 
     def pick(a, b):
+        if np.ndim(a) == 0 or np.shape(a)[0] != n:
+            return b
         x = namespace(a, b, mask)
         m = x.asarray(mask)
         return x.where(m.reshape(m.shape + (1,) * (x.ndim(a) - 1)), a, b)
