@@ -116,8 +116,9 @@ def bench_mjx(task, n, cams, steps, size, impl, profile, sim):
     dt = time.perf_counter() - t0
     out = {"env_steps_per_s": n * steps / dt, "frames_per_s": n * steps * len(CAMS) / dt if cams else 0.0,
            "reset_s": round(reset_s, 3), "compile_s": round(compile_s, 2)}
-    if profile and impl == "jax":
-        out["profile_ms_per_step"] = profile_mjx(env, state, acts[0])
+    if profile:
+        out["profile_ms_per_step"] = (profile_mjx(env, state, acts[0]) if impl == "jax"
+                                      else profile_warp(env, state, acts[0], cams))
     return out
 
 
@@ -158,6 +159,33 @@ def profile_mjx(env, state, action):
     }
     res = {k: round(1e3 * v * sub, 3) for k, v in res.items()}
     res["full control step"] = round(1e3 * _timeit(env._mjx_step, state, action), 3)
+    return res
+
+
+def profile_warp(env, state, action, cams):
+    """MJX-Warp: ms per control step of each stage (x substeps where the stage runs per substep). Warp's
+    `mjx.step` is one fused call (collision, constraints, solver, integration), so it is timed as a whole."""
+    from mujoco import mjx
+    from dynin_jax.envs.mjx_libero import controller
+    m, sub, d = env.physics.m, env.cfg.sim.substeps, state.physics
+    vm = lambda f: jax.jit(jax.vmap(f))  # noqa: E731
+    fwd = vm(lambda d: mjx.forward(m, d))
+    stp = vm(lambda d: mjx.step(m, d))
+    ctrl = vm(lambda d: env.physics._inputs(d))
+    inputs = ctrl(d)
+    osc = jax.jit(jax.vmap(lambda *x: controller.osc_torques(*x)))
+    res = {
+        "step (collision + constraints + solver + integration + position/velocity)": _timeit(stp, d),
+        "forward (kinematics, collision, constraint rows, no integration)": _timeit(fwd, d),
+        "controller inputs (jac, full_m)": _timeit(ctrl, d),
+        "osc math": _timeit(osc, *inputs, inputs[6], inputs[7], state.q_null),
+    }
+    res = {k: round(1e3 * v * sub, 3) for k, v in res.items()}
+    if cams:
+        rend = env._renderer
+        res["render both cameras (BVH refit + ray trace)"] = round(
+            1e3 * _timeit(jax.jit(lambda d: rend.render(m, d)[0]), d), 3)
+    res["full control step (physics only)"] = round(1e3 * _timeit(env._mjx_step, state, action), 3)
     return res
 
 
