@@ -10,7 +10,8 @@ Run (one GPU; each stage resumes, so a killed command is simply run again):
 Variants (comma-separated): `tiny`; `quick` (one GPU in ~25-30 min: 15 demos per task, 2.5k updates, 8 / 3
 rollouts per task); `tokenizer=lfq|color_grid` (tiny default color_grid, full lfq);
 `suites=all|spatial+object|...` (`all` = every suite mjx_libero registers when the recipe runs);
-`tasks=0+3` (task indices per suite); `episodes=N` (demos per task incl. held-out); `steps=N` (policy
+`tasks=0+3` (task indices per suite); `sim=c|warp` (warp: MJX-Warp physics + batch renderer for demos
+and rollouts, for GPU machines without OpenGL); `episodes=N` (demos per task incl. held-out); `steps=N` (policy
 updates); `eval_episodes=N` (rollouts per task for every setting). Ablations (issue 11 item 3):
 `ablation=po_only` (Policy-only Stage-2 mixture: a new model, use its own --workdir),
 `ablation=no_cache` (adds BL7 rollouts without context reuse), `ablation=tau_sweep` (adds a BL7
@@ -44,7 +45,7 @@ def _setting(composition, decode, episodes=None, **extra):
 
 def get_config(arg: str = ""):
     args = parse_variants(arg, {"tiny", "quick", "tokenizer", "suites", "tasks", "episodes", "steps",
-                                "ablation", "eval_episodes"})
+                                "ablation", "eval_episodes", "sim"})
     tiny = bool(args.get("tiny"))
     c = ml_collections.ConfigDict()
     c.name = "libero_small" + ("_tiny" if tiny else "")
@@ -52,7 +53,7 @@ def get_config(arg: str = ""):
 
     # ---- collect: scripted experts -> MCAP shards (envs/mjx_libero/collect.py, demo_writer.py) ----
     c.collect = dict(episodes_per_task=50, heldout_per_task=5, tasks="", num_envs=10, image_size=128,
-                     backend="c", only_success=True, workers=0, source="mjx_libero")
+                     backend="c", impl="jax", only_success=True, workers=0, source="mjx_libero")
 
     # ---- vision tokenizer: configs/tokenizer_mjx.py's small LFQ, trained on the demo renders ----
     c.tokenizer = dict(
@@ -97,7 +98,8 @@ def get_config(arg: str = ""):
     settings = [_setting(comp, dec, episodes=None if (comp, dec) == ("goal_guided", "bl7") else 20)
                 for comp in ("action_only", "goal_guided") for dec in ("base", "bl7", "bl35")]
     c.evaluate = dict(
-        settings=settings, episodes=50, num_envs=50, backend="c", videos=2, instructions="direct",
+        settings=settings, episodes=50, num_envs=50, envs_per_task=None, backend="c", impl="jax", videos=2,
+        instructions="direct",
         execute_steps=5, tau=0.9, workers=8, worker_kind="process",  # C MuJoCo in 8 processes
         offline=dict(samples_per_episode=4, batch=32, decodes=["base", "bl7", "bl35"], no_cache=True,
                      compositions=["action_only", "goal_guided"], image_metrics=True))
@@ -138,6 +140,16 @@ def get_config(arg: str = ""):
         c.evaluate.update(episodes=8)
         c.evaluate.settings = [dict(s, episodes=None if s["decode"] == "bl7" else 3) for s in c.evaluate.settings]
         c.evaluate.offline.update(samples_per_episode=2)
+    sim = args.get("sim", "c")
+    if sim == "warp":
+        # GPU machines without an OpenGL context (no EGL/OSMesa): MJX-Warp physics and its batch renderer for
+        # the demos and the rollouts, in this process (the envs live on the accelerator next to the policy);
+        # 40 tasks in flight with 12 slots each, refilled as episodes end.
+        c.collect.update(backend="mjx", impl="warp", workers=1)
+        c.evaluate.update(backend="mjx", impl="warp", workers=1, worker_kind="thread", num_envs=480,
+                          envs_per_task=12)
+    elif sim != "c":
+        raise ValueError(f"sim={sim!r}; expected 'c' (C MuJoCo + CPU renderer) or 'warp' (MJX-Warp on a GPU)")
     if "tasks" in args:
         c.collect.tasks = str(args["tasks"]).replace("+", ",")
     if "episodes" in args:

@@ -74,6 +74,7 @@ class TaskJob:
     image_size: int
     backend: str
     only_success: bool
+    impl: str = "jax"            # MJX implementation when backend == 'mjx'
 
     @property
     def train_path(self) -> str:
@@ -98,7 +99,7 @@ def collect_one(job: TaskJob) -> dict:
     with DemoWriter(os.path.join(job.root, "demos"), job.suite, format="mcap") as train_w, \
             DemoWriter(os.path.join(job.root, "heldout"), job.suite, format="mcap") as held_w:
         for demo in collect_task(f"{job.suite}/{job.name}", job.episodes, num_envs=job.num_envs,
-                                 image_size=job.image_size, backend=job.backend):
+                                 image_size=job.image_size, backend=job.backend, impl=job.impl):
             counts["attempted"] += 1
             counts["success"] += bool(demo.success)
             if job.only_success and not demo.success:
@@ -120,7 +121,7 @@ def collect_one(job: TaskJob) -> dict:
 
 def collect_many(jobs: list[TaskJob], workers: int) -> list[dict]:
     """collect_one over jobs, in `workers` spawned processes when > 1 (JAX does not survive fork)."""
-    if workers <= 1 or len(jobs) <= 1:
+    if workers <= 1 or len(jobs) <= 1 or any(j.backend == "mjx" for j in jobs):  # MJX runs on the accelerator here
         return [collect_one(j) for j in jobs]
     import multiprocessing as mp
     from dynin_jax.config_variants import CPU_WORKER_ENV, temporary_environ

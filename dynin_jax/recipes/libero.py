@@ -217,7 +217,7 @@ class Recipe:
         for suite, index, name, _ in resolve_tasks(self.suites(), c["tasks"]):
             unit = st.Unit(self.root, f"collect/tasks/{suite}__{index}")
             job = TaskJob(suite, index, name, self.root, episodes, heldout, int(c["num_envs"]),
-                          int(c["image_size"]), c["backend"], bool(c["only_success"]))
+                          int(c["image_size"]), c["backend"], bool(c["only_success"]), c.get("impl", "jax"))
             inputs = {"job": {k: v for k, v in job.__dict__.items() if k != "root"}}
             if unit.status(inputs) == "done":
                 done[(suite, index)] = unit.marker()["summary"]
@@ -448,7 +448,7 @@ class Recipe:
         suites = [short_name(s) for s in self.suites()]
         for s in e["settings"]:
             unit = st.Unit(self.root, f"evaluate/rollouts/{s['name']}")
-            inputs = {**base, "setting": s, **{k: e.get(k) for k in ("episodes", "num_envs", "backend", "videos",
+            inputs = {**base, "setting": s, **{k: e.get(k) for k in ("episodes", "num_envs", "envs_per_task", "backend", "impl", "videos",
                                                                       "instructions", "execute_steps", "tau")}}
             if unit.status(inputs) == "done":
                 summary["settings"][s["name"]] = unit.marker()["summary"]
@@ -525,7 +525,8 @@ def eval_kwargs(EvalConfig, setting: dict, e: dict, *, checkpoint: str, out: str
         "episodes": int(setting.get("episodes") or e["episodes"]), "composition": setting["composition"],
         "decode": setting["decode"], "tau": setting.get("tau"), "execute_steps": int(e["execute_steps"]),
         "instructions": tuple(t for t in tracks.split(",") if t) if tracks not in ("", "direct") else None,
-        "num_envs": int(e["num_envs"]), "backend": e["backend"], "videos": int(e["videos"]), "progress": False,
+        "num_envs": int(e["num_envs"]), "envs_per_task": e.get("envs_per_task"), "backend": e["backend"],
+        "impl": e.get("impl", "jax"), "videos": int(e["videos"]), "progress": False,
         "workers": int(e.get("workers", 1)), "worker_kind": e.get("worker_kind", "thread")}
     fields = _eval_fields(EvalConfig)
     missing = sorted(k for k in ("out", "checkpoint", "suites", "episodes") if k not in fields)

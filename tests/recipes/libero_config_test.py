@@ -95,3 +95,23 @@ def test_quick_and_eval_episodes_variants():
     assert _train_config(q).model_config().vocab_size >= 139520
     e = _cfg("eval_episodes=7")
     assert e["evaluate"]["episodes"] == 7 and all(s["episodes"] is None for s in e["evaluate"]["settings"])
+
+
+def test_sim_warp_variant_routes_demos_and_rollouts_through_mjx_warp(tmp_path):
+    from dynin_jax.eval import EvalConfig
+    from dynin_jax.recipes.demos import TaskJob
+    from dynin_jax.recipes.libero import eval_kwargs
+    c = _cfg("quick,sim=warp")
+    assert (c["collect"]["backend"], c["collect"]["impl"], c["collect"]["workers"]) == ("mjx", "warp", 1)
+    e = c["evaluate"]
+    assert (e["backend"], e["impl"], e["worker_kind"], e["envs_per_task"]) == ("mjx", "warp", "thread", 12)
+    kw = eval_kwargs(EvalConfig, e["settings"][0], e, checkpoint="ck", out=str(tmp_path), suites=["spatial"], tasks="")
+    cfg = EvalConfig(**kw)
+    assert (cfg.backend, cfg.impl, cfg.envs_per_task, cfg.num_envs) == ("mjx", "warp", 12, 480)
+    plain = EvalConfig(**eval_kwargs(EvalConfig, e["settings"][0], _cfg("quick")["evaluate"], checkpoint="ck",
+                                     out=str(tmp_path), suites=["spatial"], tasks=""))
+    assert (plain.backend, plain.impl, plain.envs_per_task) == ("c", "jax", None)
+    job = TaskJob("libero_spatial", 0, "t", str(tmp_path), 3, 1, 3, 32, "mjx", True, "warp")
+    assert job.impl == "warp" and TaskJob("s", 0, "t", "r", 3, 1, 3, 32, "c", True).impl == "jax"
+    with pytest.raises(ValueError, match=r"sim='gpu'; expected 'c'"):
+        _cfg("sim=gpu")

@@ -19,8 +19,9 @@ import numpy as np
 
 
 def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: int, backend: str = "c",
-                 only_success: bool = False, progress=None):
-    """Yields Demo records for init states 0..episodes-1 of one task."""
+                 impl: str = "jax", only_success: bool = False, progress=None):
+    """Yields Demo records for init states 0..episodes-1 of one task. backend='mjx' with impl='warp' renders
+    with the MJX-Warp batch renderer (GPU machines without an OpenGL context)."""
     import jax
 
     from .demo_writer import Demo
@@ -30,7 +31,8 @@ def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: in
     for start in range(0, episodes, num_envs):
         ids = np.arange(start, min(start + num_envs, episodes))
         if env is None or env.num_envs != len(ids):
-            env = make(task_name, num_envs=len(ids), backend=backend, init="fixed",
+            kw = {"impl": impl} if backend == "mjx" else {}
+            env = make(task_name, num_envs=len(ids), backend=backend, init="fixed", **kw,
                        cameras=("agentview", "robot0_eye_in_hand"), image_size=image_size)
             expert = Expert(env)
         state = env.reset(jax.random.split(jax.random.key(0), len(ids)), init_ids=ids)
@@ -77,6 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--num-envs", type=int, default=10, help="episodes simulated together")
     ap.add_argument("--image-size", type=int, default=128, help="128 or 256 (square)")
     ap.add_argument("--backend", default="c", choices=("c", "mjx"))
+    ap.add_argument("--impl", default="jax", choices=("jax", "warp"),
+                    help="MJX implementation with --backend mjx (warp: MJX-Warp physics and batch renderer)")
     ap.add_argument("--only-success", action="store_true", help="drop failed episodes")
     ap.add_argument("--format", default=None, choices=(None, "mcap", "npz"))
     args = ap.parse_args(argv)
@@ -96,7 +100,7 @@ def main(argv=None) -> int:
         for task in tasks:
             ok = n = 0
             for demo in collect_task(task.full_name, args.episodes, num_envs=args.num_envs,
-                                     image_size=args.image_size, backend=args.backend,
+                                     image_size=args.image_size, backend=args.backend, impl=args.impl,
                                      only_success=args.only_success, progress=bar):
                 writer.add(demo)
                 ok += demo.success
