@@ -77,8 +77,8 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         controller=args.controller, execute_steps=args.execute_steps, perturb=args.perturb,
         perturb_mode=args.perturb_mode, clean=args.clean, instructions=read_json_list(args.instructions, "instructions"),
         num_envs=args.num_envs, envs_per_task=args.envs_per_task, groups=args.groups, workers=args.workers,
-        worker_kind=args.worker_kind, backend=args.backend, impl=args.impl, image_size=args.image_size, videos=args.videos,
-        video_fps=args.video_fps, seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress)
+        worker_kind=args.worker_kind, backend=args.backend, impl=args.impl, image_size=args.image_size,
+        videos=args.videos, video_fps=args.video_fps, seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress)
 
 
 def main(argv=None, **run_kw) -> int:

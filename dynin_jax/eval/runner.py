@@ -197,8 +197,8 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
         raise SetupError(str(e)) from e
     lsize = config_lib.lane_size(cfg)
     num_lanes = max(1, min(cfg.num_envs // lsize, len(pending) or 1))
-    spec = RunSpec(env_factory=env_factory, lane_size=lsize, episodes=cfg.episodes, backend=cfg.backend, impl=cfg.impl,
-                   image_size=int(image_size), needs_images=remote, local_agent=None if remote else cfg.policy,
+    spec = RunSpec(env_factory=env_factory, lane_size=lsize, episodes=cfg.episodes, backend=cfg.backend,
+                   impl=cfg.impl, image_size=int(image_size), needs_images=remote, local_agent=None if remote else cfg.policy,
                    execute_steps=execute_steps, seed=cfg.seed, videos=cfg.videos,
                    video_dir=os.path.join(cfg.out, "videos"), video_fps=cfg.video_fps)
     fp = cfg.fingerprint()

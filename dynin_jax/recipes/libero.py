@@ -448,8 +448,9 @@ class Recipe:
         suites = [short_name(s) for s in self.suites()]
         for s in e["settings"]:
             unit = st.Unit(self.root, f"evaluate/rollouts/{s['name']}")
-            inputs = {**base, "setting": s, **{k: e.get(k) for k in ("episodes", "num_envs", "envs_per_task", "backend", "impl", "videos",
-                                                                      "instructions", "execute_steps", "tau")}}
+            keys = ("episodes", "num_envs", "envs_per_task", "backend", "impl", "videos", "instructions",
+                    "execute_steps", "tau")
+            inputs = {**base, "setting": s, **{k: e.get(k) for k in keys}}
             if unit.status(inputs) == "done":
                 summary["settings"][s["name"]] = unit.marker()["summary"]
                 outputs.append(os.path.join(unit.dir, "results.json"))
