@@ -1,4 +1,4 @@
-"""Videos: the first N successes and first N failures of each task (episode order, across waves), one mp4 each,
+"""Videos: the first N successes and first N failures of each task (episode order, across refilled slots), one mp4 each,
 holding the episode's frames from reset to its last step."""
 
 import os
@@ -25,7 +25,7 @@ def test_write_mp4_rejects_bad_frames(tmp_path):
         write_mp4(str(tmp_path / "a.mp4"), np.zeros((3, 16, 16, 3), np.float32))
 
 
-def test_videos_follow_episode_order_across_waves(tmp_path):
+def test_videos_follow_episode_order_across_refilled_slots(tmp_path):
     import imageio.v2 as imageio
     cfg = EvalConfig(out=str(tmp_path / "v"), policy="checkpoint", suites=("spatial",), tasks=(0, 1), episodes=8,
                      num_envs=6, envs_per_task=3, videos=2, progress=False)
