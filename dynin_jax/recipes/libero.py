@@ -23,7 +23,7 @@ import logging
 import os
 import sys
 import time
-from typing import Any, Sequence
+from typing import Sequence
 
 from dynin_jax.config_variants import plain
 from dynin_jax.recipes import stages as st
@@ -435,15 +435,7 @@ class Recipe:
             path = st.write_json(os.path.join(off.dir, "offline.json"), res)
             off.finish(off_inputs, [path], {"file": os.path.relpath(path, self.root)})
         outputs.append(os.path.join(off.dir, "offline.json"))
-        try:
-            from dynin_jax import eval as eval_pkg
-            run_evaluation, EvalConfig = eval_pkg.run_evaluation, eval_pkg.EvalConfig
-        except (ImportError, AttributeError) as exc:
-            msg = (f"rollouts skipped: dynin_jax.eval.run_evaluation / EvalConfig are not available ({exc}); "
-                   "rerun the evaluate stage once the evaluation module is in the checkout")
-            log.warning(msg)
-            self.notes["evaluate"] = msg
-            return False, {}, []
+        from dynin_jax.eval import EvalConfig, run_evaluation
         from dynin_jax.recipes.demos import short_name
         suites = [short_name(s) for s in self.suites()]
         for s in e["settings"]:
@@ -456,7 +448,7 @@ class Recipe:
                 outputs.append(os.path.join(unit.dir, "results.json"))
                 continue
             unit.begin(inputs)
-            kwargs = eval_kwargs(EvalConfig, s, e, checkpoint=self.checkpoint_dir, out=unit.dir, suites=suites,
+            kwargs = eval_kwargs(s, e, checkpoint=self.checkpoint_dir, out=unit.dir, suites=suites,
                                  tasks=self.cfg["collect"]["tasks"])
             policy = self.setting_policy(s)
             last_s = 0.0
@@ -510,17 +502,11 @@ class Recipe:
 
 
 # ---- EvalConfig of dynin_jax.eval (the rollout harness) ---------------------------------------------
-def _eval_fields(EvalConfig) -> set:
-    import dataclasses
-    return {f.name for f in dataclasses.fields(EvalConfig)}
-
-
-def eval_kwargs(EvalConfig, setting: dict, e: dict, *, checkpoint: str, out: str, suites: list[str],
-                tasks: str) -> dict:
+def eval_kwargs(setting: dict, e: dict, *, checkpoint: str, out: str, suites: list[str], tasks: str) -> dict:
     """EvalConfig keyword arguments of one rollout setting (the policy object itself is passed to
     run_evaluation, so decode / composition here only label and fingerprint the results)."""
     tracks = e.get("instructions") or ""
-    want: dict[str, Any] = {
+    return {
         "out": out, "env": "mjx_libero", "policy": "checkpoint", "checkpoint": checkpoint, "suites": tuple(suites),
         "tasks": tuple(int(x) for x in str(tasks).split(",") if str(x).strip()) or None,
         "episodes": int(setting.get("episodes") or e["episodes"]), "composition": setting["composition"],
@@ -529,11 +515,6 @@ def eval_kwargs(EvalConfig, setting: dict, e: dict, *, checkpoint: str, out: str
         "num_envs": int(e["num_envs"]), "envs_per_task": e.get("envs_per_task"), "backend": e["backend"],
         "impl": e.get("impl", "jax"), "videos": int(e["videos"]), "progress": False,
         "workers": int(e.get("workers", 1)), "worker_kind": e.get("worker_kind", "thread")}
-    fields = _eval_fields(EvalConfig)
-    missing = sorted(k for k in ("out", "checkpoint", "suites", "episodes") if k not in fields)
-    if missing:
-        raise ValueError(f"dynin_jax.eval.EvalConfig has no field(s) {missing}; fields: {sorted(fields)}")
-    return {k: v for k, v in want.items() if k in fields}
 
 
 def _device() -> str:

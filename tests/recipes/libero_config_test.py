@@ -105,10 +105,10 @@ def test_sim_warp_variant_routes_demos_and_rollouts_through_mjx_warp(tmp_path):
     assert (c["collect"]["backend"], c["collect"]["impl"], c["collect"]["workers"]) == ("mjx", "warp", 1)
     e = c["evaluate"]
     assert (e["backend"], e["impl"], e["worker_kind"], e["envs_per_task"]) == ("mjx", "warp", "thread", 12)
-    kw = eval_kwargs(EvalConfig, e["settings"][0], e, checkpoint="ck", out=str(tmp_path), suites=["spatial"], tasks="")
+    kw = eval_kwargs(e["settings"][0], e, checkpoint="ck", out=str(tmp_path), suites=["spatial"], tasks="")
     cfg = EvalConfig(**kw)
     assert (cfg.backend, cfg.impl, cfg.envs_per_task, cfg.num_envs) == ("mjx", "warp", 12, 480)
-    plain = EvalConfig(**eval_kwargs(EvalConfig, e["settings"][0], _cfg("quick")["evaluate"], checkpoint="ck",
+    plain = EvalConfig(**eval_kwargs(e["settings"][0], _cfg("quick")["evaluate"], checkpoint="ck",
                                      out=str(tmp_path), suites=["spatial"], tasks=""))
     assert (plain.backend, plain.impl, plain.envs_per_task) == ("c", "jax", None)
     job = TaskJob("libero_spatial", 0, "t", str(tmp_path), 3, 1, 3, 32, "mjx", True, "warp")

@@ -5,7 +5,6 @@ import json
 import os
 
 import numpy as np
-import pytest
 
 from dynin_jax.recipes import stages as st
 from dynin_jax.recipes.libero import Recipe, eval_kwargs, load_config
@@ -82,14 +81,14 @@ def test_report_has_every_section_and_reads_the_files(tmp_path):
 
 
 def test_eval_kwargs_make_a_valid_eval_config(tmp_path):
-    ev = pytest.importorskip("dynin_jax.eval")
+    from dynin_jax.eval import EvalConfig
     from dynin_jax.eval.config import units, validate
     cfg = load_config(CFG + ":ablation=tau_sweep")
     e = cfg["evaluate"]
     for s in e["settings"]:
-        kw = eval_kwargs(ev.EvalConfig, s, e, checkpoint=str(tmp_path), out=str(tmp_path / "o"),
+        kw = eval_kwargs(s, e, checkpoint=str(tmp_path), out=str(tmp_path / "o"),
                          suites=["spatial", "object"], tasks="0,3")
-        c = ev.EvalConfig(**kw)
+        c = EvalConfig(**kw)
         validate(c)
         assert c.decode == s["decode"] and c.composition == s["composition"] and c.tasks == (0, 3)
         assert c.episodes == (s["episodes"] or e["episodes"]) and c.instructions is None
