@@ -7,8 +7,8 @@ Run (one GPU; each stage resumes, so a killed command is simply run again):
   python -m dynin_jax.recipes.libero --config configs/libero_small.py --workdir runs/libero_small
   python -m dynin_jax.recipes.libero ... --stages collect,tokenizer --time-limit-s 540   # <= 10 min calls
 
-Variants (comma-separated): `tiny`; `quick` (one GPU in ~25-30 min: 15 demos per task, 2.5k updates, 8 / 3
-rollouts per task); `tokenizer=lfq|color_grid` (tiny default color_grid, full lfq);
+Variants (comma-separated): `tiny`; `quick` (one GPU in ~25 min with `sim=warp,suites=spatial+goal`: 24 demos
+per task, 1.5k updates, the two BL7 compositions at 12 rollouts per task); `tokenizer=lfq|color_grid` (tiny default color_grid, full lfq);
 `suites=all|spatial+object|...` (`all` = every suite mjx_libero registers when the recipe runs);
 `tasks=0+3` (task indices per suite); `sim=c|warp` (warp: MJX-Warp physics + batch renderer for demos
 and rollouts, for GPU machines without OpenGL); `episodes=N` (demos per task incl. held-out); `steps=N` (policy
@@ -130,16 +130,18 @@ def get_config(arg: str = ""):
         c.evaluate.offline.update(samples_per_episode=2, batch=8, decodes=["bl7"], no_cache=False)
 
     if args.get("quick") and not tiny:
-        # One GPU inside one ~30-minute machine hold (the workdir does not outlive it): fewer demos, a
-        # 3-minute tokenizer, 2.5k policy updates, fewer rollouts. Expect lower success than the default.
-        c.collect.update(episodes_per_task=15, heldout_per_task=2, num_envs=8)
+        # One GPU inside one ~30-minute machine hold (the workdir does not outlive it; measured on an H100 with
+        # sim=warp and suites=spatial+goal, docs/results.md): 24 demos per task (22 + 2 held out), a
+        # 150-second tokenizer, 1.5k policy updates, the two BL7 compositions at 12 rollouts per task.
+        # Expect lower success than the default.
+        c.collect.update(episodes_per_task=24, heldout_per_task=2, num_envs=8)
         c.tokenizer.update(max_frames=20000)
-        c.tokenizer.config.run.update(time_limit_s=180.0)
-        c.train.optim.update(total_steps=2500, warmup_steps=250)
-        c.train.run.update(max_steps=2500, save_every=500)
-        c.evaluate.update(episodes=8)
-        c.evaluate.settings = [dict(s, episodes=None if s["decode"] == "bl7" else 3) for s in c.evaluate.settings]
-        c.evaluate.offline.update(samples_per_episode=2)
+        c.tokenizer.config.run.update(time_limit_s=150.0)
+        c.train.optim.update(total_steps=1500, warmup_steps=150)
+        c.train.run.update(max_steps=1500, save_every=500)
+        c.evaluate.update(episodes=12)
+        c.evaluate.settings = [dict(s, episodes=None) for s in c.evaluate.settings if s["decode"] == "bl7"]
+        c.evaluate.offline.update(samples_per_episode=2, decodes=["bl7"], no_cache=False)
     sim = args.get("sim", "c")
     if sim == "warp":
         # GPU machines without an OpenGL context (no EGL/OSMesa): MJX-Warp physics and its batch renderer for
@@ -156,6 +158,8 @@ def get_config(arg: str = ""):
         n = int(args["episodes"])
         c.collect.episodes_per_task = n
         c.collect.heldout_per_task = min(c.collect.heldout_per_task, max(n - 1, 0))
+    if sim == "warp":  # one batch per task: an MJX-Warp step costs about the same for 1 or 4096 envs
+        c.collect.num_envs = c.collect.episodes_per_task
     if "steps" in args:
         n = int(args["steps"])
         c.train.optim.total_steps = c.train.run.max_steps = n

@@ -422,19 +422,6 @@ class Recipe:
         e = self.cfg["evaluate"]
         base = {"train": self.marker_digest("train"), "suites": self.suites(), "tasks": self.cfg["collect"]["tasks"]}
         complete, summary, outputs = True, {"settings": {}}, []
-        off = st.Unit(self.root, "evaluate/offline")
-        off_inputs = {**base, "offline": e["offline"]}
-        try:
-            off_state = off.status(off_inputs)
-        except st.InputsConflict:
-            off_state = "fresh"  # derived numbers: recompute
-        if off_state != "done":
-            off.begin(off_inputs)
-            policy = self.base_policy()
-            res = offline_metrics(policy, self.heldout_paths(), image_decoder(policy), e["offline"])
-            path = st.write_json(os.path.join(off.dir, "offline.json"), res)
-            off.finish(off_inputs, [path], {"file": os.path.relpath(path, self.root)})
-        outputs.append(os.path.join(off.dir, "offline.json"))
         from dynin_jax.eval import EvalConfig, run_evaluation
         from dynin_jax.recipes.demos import short_name
         suites = [short_name(s) for s in self.suites()]
@@ -467,6 +454,22 @@ class Recipe:
             unit.finish(inputs, [path], short)
             summary["settings"][s["name"]] = short
             outputs.append(path)
+        off = st.Unit(self.root, "evaluate/offline")
+        off_inputs = {**base, "offline": e["offline"]}
+        try:
+            off_state = off.status(off_inputs)
+        except st.InputsConflict:
+            off_state = "fresh"  # derived numbers: recompute
+        if off_state != "done":  # after the rollouts: those are the headline a time limit should not cut
+            if self.remaining_s() <= 0:
+                self.notes["evaluate"] = "time limit before the offline metrics; run again to continue"
+                return False, {}, []
+            off.begin(off_inputs)
+            policy = self.base_policy()
+            res = offline_metrics(policy, self.heldout_paths(), image_decoder(policy), e["offline"])
+            path = st.write_json(os.path.join(off.dir, "offline.json"), res)
+            off.finish(off_inputs, [path], {"file": os.path.relpath(path, self.root)})
+        outputs.append(os.path.join(off.dir, "offline.json"))
         return complete, summary, outputs
 
     def base_policy(self):

@@ -48,3 +48,28 @@ def test_videos_follow_episode_order_across_refilled_slots(tmp_path):
             assert frames[0].shape == (16, 16, 3)
     leftovers = [f for _, _, fs in os.walk(tmp_path / "v" / "videos") for f in fs if "partial" in f]
     assert leftovers == []
+
+
+def test_cv2_writer_round_trip(tmp_path):
+    """The OpenCV fallback (GPU images with OpenCV but no ffmpeg binary): frame count, size and colours
+    (RGB order) survive, within MPEG-4 quantisation."""
+    cv2 = pytest.importorskip("cv2")
+    t = np.arange(6)
+    frames = np.zeros((6, 32, 48, 3), np.uint8)
+    frames[..., 0] = 200                       # red everywhere
+    frames[:, :, :24, 2] = (40 * t)[:, None, None]  # blue ramps over time on the left half
+    path = write_mp4(str(tmp_path / "c.mp4"), frames, fps=10, kind="cv2")
+    cap = cv2.VideoCapture(path)
+    got = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        got.append(f[..., ::-1])
+    cap.release()
+    got = np.stack(got).astype(float)
+    assert got.shape == frames.shape
+    assert abs(got[..., 0].mean() - 200) < 8
+    left_blue = got[:, 4:28, 4:20, 2].mean(axis=(1, 2))
+    np.testing.assert_allclose(left_blue, 40 * t, atol=12)
+    assert not [f for f in os.listdir(tmp_path) if "partial" in f]

@@ -103,6 +103,9 @@ def test_sim_warp_variant_routes_demos_and_rollouts_through_mjx_warp(tmp_path):
     from dynin_jax.recipes.libero import eval_kwargs
     c = _cfg("quick,sim=warp")
     assert (c["collect"]["backend"], c["collect"]["impl"], c["collect"]["workers"]) == ("mjx", "warp", 1)
+    assert c["collect"]["num_envs"] == c["collect"]["episodes_per_task"]  # one batch per task
+    assert _cfg("quick,sim=warp,episodes=9")["collect"]["num_envs"] == 9
+    assert _cfg("quick")["collect"]["num_envs"] == 8
     e = c["evaluate"]
     assert (e["backend"], e["impl"], e["worker_kind"], e["envs_per_task"]) == ("mjx", "warp", "thread", 12)
     kw = eval_kwargs(e["settings"][0], e, checkpoint="ck", out=str(tmp_path), suites=["spatial"], tasks="")
