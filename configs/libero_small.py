@@ -147,8 +147,8 @@ def get_config(arg: str = ""):
         # GPU machines without an OpenGL context (no EGL/OSMesa): MJX-Warp physics and its batch renderer for
         # the demos and the rollouts, in this process (the envs live on the accelerator next to the policy);
         # 40 tasks in flight with 12 slots each, refilled as episodes end.
-        c.collect.update(backend="mjx", impl="warp", workers=1)
-        c.evaluate.update(backend="mjx", impl="warp", workers=1, worker_kind="thread", num_envs=480,
+        c.collect.update(backend="mjx", impl="warp", workers=4)
+        c.evaluate.update(backend="mjx", impl="warp", workers=4, worker_kind="thread", num_envs=480,
                           envs_per_task=12)
     elif sim != "c":
         raise ValueError(f"sim={sim!r}; expected 'c' (C MuJoCo + CPU renderer) or 'warp' (MJX-Warp on a GPU)")

@@ -120,9 +120,15 @@ def collect_one(job: TaskJob) -> dict:
 
 
 def collect_many(jobs: list[TaskJob], workers: int) -> list[dict]:
-    """collect_one over jobs, in `workers` spawned processes when > 1 (JAX does not survive fork)."""
-    if workers <= 1 or len(jobs) <= 1 or any(j.backend == "mjx" for j in jobs):  # MJX runs on the accelerator here
+    """collect_one over jobs: C MuJoCo in `workers` spawned processes when > 1 (JAX does not survive fork);
+    MJX in `workers` threads of this process (the accelerator's; one task's compilation and shard encoding
+    overlap the others' steps, which dominate little at demo batch sizes)."""
+    if workers <= 1 or len(jobs) <= 1:
         return [collect_one(j) for j in jobs]
+    if any(j.backend == "mjx" for j in jobs):
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(min(workers, len(jobs)), thread_name_prefix="collect") as pool:
+            return list(pool.map(collect_one, jobs))
     import multiprocessing as mp
     from dynin_jax.config_variants import CPU_WORKER_ENV, temporary_environ
     # the workers simulate on CPU (C MuJoCo); keep them off the accelerator the parent may hold

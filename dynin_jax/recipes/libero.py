@@ -34,7 +34,7 @@ STAGES = ("collect", "tokenizer", "train", "evaluate", "report")
 ADDITIVE = {"collect": {"tasks"}, "tokenizer": set(), "train": set(), "evaluate": {"settings", "offline"},
             "report": {"report", "collect", "tokenizer", "train", "evaluate", "evaluate_units"}}
 INCOMPLETE = 3
-TRAIN_MARGIN_S = 150.0  # model init + compilation + the final save, outside the train loop's clock
+TRAIN_MARGIN_S = 20.0  # the train loop stops at a wall-clock deadline (after its final save) this long before the limit
 log = logging.getLogger("dynin_jax.recipes.libero")
 
 
@@ -383,8 +383,8 @@ class Recipe:
         if tc["model"]["attention_impl"] == "cudnn" and jax.default_backend() != "gpu":
             log.warning("attention_impl='cudnn' needs a GPU; using 'xla' on %s", jax.default_backend())
             tc["model"]["attention_impl"] = "xla"
-        if self.remaining_s() < float("inf"):  # the loop's clock starts after init and compilation
-            tc["run"]["time_limit_s"] = max(self.remaining_s() - TRAIN_MARGIN_S, 1.0)
+        if self.remaining_s() < float("inf"):  # a deadline: init and compilation count against it too
+            tc["run"]["deadline_unix"] = time.time() + max(self.remaining_s() - TRAIN_MARGIN_S, 1.0)
         cfg = config_lib.from_dict(tc)
         st.write_json(os.path.join(self.train_dir, "train_config.json"), tc)
         last = run_train(cfg, self.train_dir)

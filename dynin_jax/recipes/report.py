@@ -205,7 +205,8 @@ def write_report(recipe) -> list[str]:
     L += [SECTIONS[3], ""]
     tc = cfg["train"]
     o = tc["objectives"]
-    L.append(f"`{tc['model']['preset']}` model ({_f((tr.get('params') or 0) / 1e6, 1)}M params), B_A = "
+    params = tr.get("params")
+    L.append(f"`{tc['model']['preset']}` model ({_f(params / 1e6 if params else None, 1)}M params), B_A = "
              f"{tc['tokens']['num_bins']}, chunk {tc['data']['action_horizon']} x {tc['data']['action_dim']} = "
              f"{tc['layout']['action_len']} tokens, exposure PO:WM:TU:GP = "
              + ":".join(str(o["exposure"].get(k, 0)) for k in ("po", "wm", "tu", "gp")) + ", lambda = ("

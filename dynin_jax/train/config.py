@@ -128,6 +128,7 @@ class RunSection:
     seed: int = 0
     init_weights_from: str = ""     # weights-only load (Stage-1 segment 2): fresh optimizer and schedule
     time_limit_s: float = 0.0       # stop (after a save) once this invocation ran this long; 0 = no limit
+    deadline_unix: float = 0.0      # stop (after a save) at this wall-clock time (time.time()); 0 = none
     tensorboard: bool = True
     progress: bool = True
 

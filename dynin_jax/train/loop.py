@@ -220,6 +220,7 @@ def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
     window = MetricsWindow({o: cfg.objectives.lambda_of(o) for o in Objective},
                            cfg.objectives.bin_mae_beta)
     t0 = t_start = time.perf_counter()
+    save_s = 0.0
     try:
         while state.step < cfg.run.max_steps:
             state, step_metrics = trainer.train_step(state)
@@ -237,14 +238,17 @@ def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
                     bar.set_postfix({k.replace("/loss", ""): f"{v:.3f}" for k, v in metrics.items()
                                      if k.endswith("/loss")})
                 t0 = time.perf_counter()
-            out_of_time = cfg.run.time_limit_s > 0 and time.perf_counter() - t_start >= cfg.run.time_limit_s
+            out_of_time = ((cfg.run.time_limit_s > 0 and time.perf_counter() - t_start >= cfg.run.time_limit_s)
+                           or (cfg.run.deadline_unix > 0 and time.time() + save_s >= cfg.run.deadline_unix))
             if state.step % cfg.run.save_every == 0 or state.step == cfg.run.max_steps or out_of_time:
+                t_save = time.perf_counter()
                 trainer.save(state)
+                save_s = max(save_s, time.perf_counter() - t_save)  # a deadline leaves room for the final save
             if bar is not None:
                 bar.update(1)
             if out_of_time:
-                log.info("run.time_limit_s=%s reached at step %d; rerun to continue", cfg.run.time_limit_s,
-                         state.step)
+                log.info("time limit (run.time_limit_s=%s, run.deadline_unix=%s) reached at step %d; rerun to "
+                         "continue", cfg.run.time_limit_s, cfg.run.deadline_unix, state.step)
                 break
     finally:
         trainer.ckpt.close()

@@ -102,7 +102,7 @@ def test_sim_warp_variant_routes_demos_and_rollouts_through_mjx_warp(tmp_path):
     from dynin_jax.recipes.demos import TaskJob
     from dynin_jax.recipes.libero import eval_kwargs
     c = _cfg("quick,sim=warp")
-    assert (c["collect"]["backend"], c["collect"]["impl"], c["collect"]["workers"]) == ("mjx", "warp", 1)
+    assert (c["collect"]["backend"], c["collect"]["impl"], c["collect"]["workers"]) == ("mjx", "warp", 4)
     assert c["collect"]["num_envs"] == c["collect"]["episodes_per_task"]  # one batch per task
     assert _cfg("quick,sim=warp,episodes=9")["collect"]["num_envs"] == 9
     assert _cfg("quick")["collect"]["num_envs"] == 8

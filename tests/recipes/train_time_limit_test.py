@@ -1,7 +1,8 @@
-"""run.time_limit_s (train/loop.py): an invocation stops after a save once over time, and the next one
+"""run.time_limit_s and run.deadline_unix (train/loop.py): an invocation stops after a save once over time, and the next one
 continues from that checkpoint (what the recipe relies on for <= 10-minute device commands)."""
 
 import os
+import time
 
 from dynin_jax.recipes.libero import load_config
 from dynin_jax.train import config as config_lib
@@ -22,7 +23,12 @@ def test_time_limit_stops_after_a_save_and_resumes(tmp_path):
     ck = Checkpointer(str(tmp_path / "checkpoints"))
     assert ck.latest_step() == 1  # saved although save_every=100
     ck.close()
-    d["run"]["time_limit_s"] = 0.0
+    d["run"].update(time_limit_s=0.0, deadline_unix=time.time() - 1.0)  # a past deadline: one more step, saved
+    run(config_lib.from_dict(d), str(tmp_path))
+    ck = Checkpointer(str(tmp_path / "checkpoints"))
+    assert ck.latest_step() == 2
+    ck.close()
+    d["run"]["deadline_unix"] = time.time() + 3600.0
     run(config_lib.from_dict(d), str(tmp_path))
     ck = Checkpointer(str(tmp_path / "checkpoints"))
     assert ck.latest_step() == 3
