@@ -118,6 +118,8 @@ def main(argv=None) -> int:
     ap.add_argument("--worker-kind", default="thread", choices=("thread", "process"))
     ap.add_argument("--backend", default="c")
     ap.add_argument("--impl", default="jax", help="--backend mjx: jax | warp (MJX-Warp physics + batch renderer)")
+    ap.add_argument("--renderer", default="auto", choices=("auto", "cpu", "warp"),
+                    help="warp with --backend c: C MuJoCo workers posed into the MJX-Warp renderer")
     ap.add_argument("--execute-steps", type=int)
     ap.add_argument("--composition")
     ap.add_argument("--decode")
@@ -148,7 +150,8 @@ def main(argv=None) -> int:
     cfg = EvalConfig(out=out, policy=kind, suites=read_json_list(args.suites, "suites"),
                      tasks=read_json_list(args.tasks, "tasks", int), episodes=args.episodes, num_envs=args.num_envs,
                      envs_per_task=args.envs_per_task, groups=args.groups, workers=args.workers,
-                     worker_kind=args.worker_kind, backend=args.backend, impl=args.impl, execute_steps=args.execute_steps,
+                     worker_kind=args.worker_kind, backend=args.backend, impl=args.impl, renderer=args.renderer,
+                     execute_steps=args.execute_steps,
                      image_size=args.image_size if policy is None else None, overwrite=True, progress=False,
                      **pol_flags)
     if kind == "checkpoint" and policy is None:

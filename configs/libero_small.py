@@ -7,11 +7,12 @@ Run (one GPU; each stage resumes, so a killed command is simply run again):
   python -m dynin_jax.recipes.libero --config configs/libero_small.py --workdir runs/libero_small
   python -m dynin_jax.recipes.libero ... --stages collect,tokenizer --time-limit-s 540   # <= 10 min calls
 
-Variants (comma-separated): `tiny`; `quick` (one GPU in ~25 min with `sim=warp,suites=spatial+goal`: 24 demos
-per task, 1.5k updates, the two BL7 compositions at 12 rollouts per task); `tokenizer=lfq|color_grid` (tiny default color_grid, full lfq);
-`suites=all|spatial+object|...` (`all` = every suite mjx_libero registers when the recipe runs);
-`tasks=0+3` (task indices per suite); `sim=c|warp` (warp: MJX-Warp physics + batch renderer for demos
-and rollouts, for GPU machines without OpenGL); `episodes=N` (demos per task incl. held-out); `steps=N` (policy
+Variants (comma-separated): `tiny`; `quick` (sized for one GPU machine hold of ~25 min: 24 demos per task, 1.5k
+updates, the two BL7 compositions at 12 rollouts per task); `tokenizer=lfq|color_grid` (tiny default color_grid,
+full lfq); `suites=all|spatial+object|...` (`all` = every suite mjx_libero registers when the recipe runs);
+`tasks=0+3` (task indices per suite); `sim=c|warp|hybrid` (for GPU machines without OpenGL: warp = MJX-Warp
+physics + batch renderer in this process; hybrid = C MuJoCo in one process per core posed into the MJX-Warp
+renderer); `episodes=N` (demos per task incl. held-out); `steps=N` (policy
 updates); `eval_episodes=N` (rollouts per task for every setting). Ablations (issue 11 item 3):
 `ablation=po_only` (Policy-only Stage-2 mixture: a new model, use its own --workdir),
 `ablation=no_cache` (adds BL7 rollouts without context reuse), `ablation=tau_sweep` (adds a BL7
@@ -27,6 +28,8 @@ peak 3e-4 with 1k warm-up instead of 2e-5; PO goal dropout 0.25 so one checkpoin
 action-only (a) and goal-guided (c) compositions; the agentview camera only (Policy.act takes one
 image); 45 training + 5 held-out demos per task (init states 0-44 / 45-49).
 """
+
+import os
 
 import ml_collections
 
@@ -53,7 +56,7 @@ def get_config(arg: str = ""):
 
     # ---- collect: scripted experts -> MCAP shards (envs/mjx_libero/collect.py, demo_writer.py) ----
     c.collect = dict(episodes_per_task=50, heldout_per_task=5, tasks="", num_envs=10, image_size=128,
-                     backend="c", impl="jax", only_success=True, workers=0, source="mjx_libero")
+                     backend="c", impl="jax", renderer="auto", only_success=True, workers=0, source="mjx_libero")
 
     # ---- vision tokenizer: configs/tokenizer_mjx.py's small LFQ, trained on the demo renders ----
     c.tokenizer = dict(
@@ -98,7 +101,8 @@ def get_config(arg: str = ""):
     settings = [_setting(comp, dec, episodes=None if (comp, dec) == ("goal_guided", "bl7") else 20)
                 for comp in ("action_only", "goal_guided") for dec in ("base", "bl7", "bl35")]
     c.evaluate = dict(
-        settings=settings, episodes=50, num_envs=50, envs_per_task=None, backend="c", impl="jax", videos=2,
+        settings=settings, episodes=50, num_envs=50, envs_per_task=None, backend="c", impl="jax", renderer="auto",
+        videos=2,
         instructions="direct",
         execute_steps=5, tau=0.9, workers=8, worker_kind="process",  # C MuJoCo in 8 processes
         offline=dict(samples_per_episode=4, batch=32, decodes=["base", "bl7", "bl35"], no_cache=True,
@@ -150,15 +154,25 @@ def get_config(arg: str = ""):
         c.collect.update(backend="mjx", impl="warp", workers=4)
         c.evaluate.update(backend="mjx", impl="warp", workers=4, worker_kind="thread", num_envs=480,
                           envs_per_task=12)
+    elif sim == "hybrid":
+        # GPU machines without OpenGL, physics on the host: C MuJoCo in one worker process per core, each
+        # posing its scenes into the MJX-Warp renderer on the GPU (demos, rollouts and the policy all see that
+        # renderer). Task setup and stepping run in parallel; an MJX-Warp step would cost the same 15-25 ms
+        # for 12 envs as for 4096 (benchmarks/RESULTS.md), and tasks cannot share a batch.
+        n = max(1, (os.cpu_count() or 2) - 2)
+        c.collect.update(backend="c", renderer="warp", workers=n)
+        c.evaluate.update(backend="c", renderer="warp", workers=n, worker_kind="process", num_envs=480,
+                          envs_per_task=12)
     elif sim != "c":
-        raise ValueError(f"sim={sim!r}; expected 'c' (C MuJoCo + CPU renderer) or 'warp' (MJX-Warp on a GPU)")
+        raise ValueError(f"sim={sim!r}; expected 'c' (C MuJoCo + CPU renderer), 'warp' (MJX-Warp on a GPU) or "
+                         f"'hybrid' (C MuJoCo + the MJX-Warp renderer)")
     if "tasks" in args:
         c.collect.tasks = str(args["tasks"]).replace("+", ",")
     if "episodes" in args:
         n = int(args["episodes"])
         c.collect.episodes_per_task = n
         c.collect.heldout_per_task = min(c.collect.heldout_per_task, max(n - 1, 0))
-    if sim == "warp":  # one batch per task: an MJX-Warp step costs about the same for 1 or 4096 envs
+    if sim in ("warp", "hybrid"):  # one batch per task: one render call per step for all of its episodes
         c.collect.num_envs = c.collect.episodes_per_task
     if "steps" in args:
         n = int(args["steps"])

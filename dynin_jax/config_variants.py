@@ -48,6 +48,14 @@ def plain(x):
 
 # child processes that simulate on the CPU: keep them off an accelerator the parent may hold
 CPU_WORKER_ENV = {"JAX_PLATFORMS": "cpu", "XLA_PYTHON_CLIENT_PREALLOCATE": "false", "CUDA_VISIBLE_DEVICES": ""}
+# C MuJoCo workers that render through MJX-Warp (renderer='warp'): they share the parent's accelerator, so
+# none of them may grab most of its memory up front
+GPU_SHARING_WORKER_ENV = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+
+
+def worker_environ(renderer: str = "auto") -> dict:
+    """Environment of a spawned C MuJoCo worker: off the accelerator unless it renders with MJX-Warp."""
+    return dict(GPU_SHARING_WORKER_ENV if renderer == "warp" else CPU_WORKER_ENV)
 
 
 class temporary_environ:

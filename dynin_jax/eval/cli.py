@@ -56,6 +56,10 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--backend", default="c", choices=("c", "mjx"))
     run.add_argument("--impl", default="jax", choices=("jax", "warp"),
                      help="MJX implementation with --backend mjx; warp also renders with the MJX-Warp batch renderer")
+    run.add_argument("--renderer", default="auto", choices=("auto", "cpu", "warp"),
+                     help="auto: CPU (OpenGL) renderer, MJX-Warp's with --impl warp; warp with --backend c: C MuJoCo "
+                          "physics posed into the MJX-Warp renderer (GPU machines without OpenGL; process workers "
+                          "share the GPU)")
     run.add_argument("--image-size", type=int, help="camera size (default: the checkpoint's; 128 otherwise)")
     run.add_argument("--seed", type=int, default=0)
     out = ap.add_argument_group("outputs")
@@ -77,7 +81,8 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         controller=args.controller, execute_steps=args.execute_steps, perturb=args.perturb,
         perturb_mode=args.perturb_mode, clean=args.clean, instructions=read_json_list(args.instructions, "instructions"),
         num_envs=args.num_envs, envs_per_task=args.envs_per_task, groups=args.groups, workers=args.workers,
-        worker_kind=args.worker_kind, backend=args.backend, impl=args.impl, image_size=args.image_size,
+        worker_kind=args.worker_kind, backend=args.backend, impl=args.impl, renderer=args.renderer,
+        image_size=args.image_size,
         videos=args.videos, video_fps=args.video_fps, seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress)
 
 

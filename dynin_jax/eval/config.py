@@ -22,7 +22,7 @@ DEFAULT_ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal
 NUM_INIT_STATES = 50
 # Fields that change what an episode does: a stored task result is reused only when they all match.
 RESULT_FIELDS = ("env", "policy", "checkpoint", "composition", "decode", "schedule", "block", "tau", "controller",
-                 "execute_steps", "episodes", "backend", "impl", "image_size", "seed", "source")
+                 "execute_steps", "episodes", "backend", "impl", "renderer", "image_size", "seed", "source")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +55,7 @@ class EvalConfig:
     worker_kind: str = "thread"           # 'thread' | 'process' (true parallel C MuJoCo)
     backend: str = "c"
     impl: str = "jax"                     # MJX implementation (backend mjx): jax | warp (GPU batch renderer)
+    renderer: str = "auto"                # auto | cpu | warp (backend c + warp: C physics, MJX-Warp frames)
     image_size: int | None = None         # None = the checkpoint's data.image_size (128 without one)
     videos: int = 0                       # first N successes and N failures per task
     video_fps: int = 20
@@ -274,6 +275,10 @@ def validate(cfg: EvalConfig) -> None:
         raise ValueError(f"--impl must be 'jax' or 'warp', got {cfg.impl!r}")
     if cfg.impl == "warp" and cfg.backend != "mjx":
         raise ValueError("--impl warp is an MJX implementation: use it with --backend mjx")
+    if cfg.renderer not in ("auto", "cpu", "warp"):
+        raise ValueError(f"--renderer must be 'auto', 'cpu' or 'warp', got {cfg.renderer!r}")
+    if cfg.renderer == "cpu" and cfg.impl == "warp":
+        raise ValueError("--impl warp renders with the MJX-Warp renderer; --renderer cpu needs --impl jax or --backend c")
     if cfg.videos < 0:
         raise ValueError(f"--videos must be >= 0, got {cfg.videos}")
     if cfg.image_size is not None:

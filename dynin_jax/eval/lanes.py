@@ -43,6 +43,7 @@ class RunSpec:
     episodes: int
     backend: str = "c"
     impl: str = "jax"
+    renderer: str = "auto"
     image_size: int = 128
     needs_images: bool = False       # remote policies see agentview images
     local_agent: str | None = None   # 'expert' | 'random' (closed loop) or None (remote policy)
@@ -96,6 +97,8 @@ class Lane:
             kw["impl"] = s.impl
         if s.needs_images or s.videos > 0:
             kw.update(cameras=(CAMERA,), image_size=s.image_size)
+            if s.renderer != "auto":
+                kw["renderer"] = s.renderer
         if unit.condition.perturb:
             from dynin_jax.envs.mjx_libero import perturb
             kw["perturb"] = perturb.parse_perturb(unit.condition.perturb)

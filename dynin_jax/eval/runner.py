@@ -41,17 +41,18 @@ class DefaultEnvFactory:
 
     def check(self, cfg: EvalConfig, conds) -> None:
         """Rejects before any env is built what an env would only reject when its lane starts."""
-        if cfg.impl != "warp":
+        if cfg.impl != "warp" and cfg.renderer != "warp":
             return
         import importlib.util
         if importlib.util.find_spec("warp") is None:
-            raise ValueError("--impl warp needs warp-lang (pip install 'mujoco-mjx[warp]'; CUDA GPU for speed)")
+            raise ValueError("--impl warp / --renderer warp need warp-lang (pip install 'mujoco-mjx[warp]'; CUDA GPU "
+                             "for speed)")
         from dynin_jax.envs.mjx_libero import perturb
         visual = sorted({f for c in conds if c.perturb for f in ("camera", "light", "background")
                          if getattr(perturb.parse_perturb(c.perturb), f)})
         if visual:
             raise ValueError(f"--perturb families {visual} are applied by the CPU renderer only; the MJX-Warp "
-                             f"renderer of --impl warp cannot show them (use --backend c)")
+                             f"renderer cannot show them (use --backend c with --renderer cpu)")
 
 
 def _unit_instructions(units) -> dict:
@@ -198,7 +199,7 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
     lsize = config_lib.lane_size(cfg)
     num_lanes = max(1, min(cfg.num_envs // lsize, len(pending) or 1))
     spec = RunSpec(env_factory=env_factory, lane_size=lsize, episodes=cfg.episodes, backend=cfg.backend,
-                   impl=cfg.impl, image_size=int(image_size), needs_images=remote, local_agent=None if remote else cfg.policy,
+                   impl=cfg.impl, renderer=cfg.renderer, image_size=int(image_size), needs_images=remote, local_agent=None if remote else cfg.policy,
                    execute_steps=execute_steps, seed=cfg.seed, videos=cfg.videos,
                    video_dir=os.path.join(cfg.out, "videos"), video_fps=cfg.video_fps)
     fp = cfg.fingerprint()

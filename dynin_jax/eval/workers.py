@@ -14,7 +14,7 @@ import os
 import threading
 import traceback
 
-from dynin_jax.config_variants import CPU_WORKER_ENV, temporary_environ
+from dynin_jax.config_variants import temporary_environ, worker_environ
 from dynin_jax.eval.lanes import RunSpec, WorkerCore
 
 
@@ -36,11 +36,12 @@ class WorkerError(RuntimeError):
 
 def _serve(conn, spec, lane_ids, environ):
     os.environ.update(environ)
-    try:
-        import jax
-        jax.config.update("jax_platforms", "cpu")
-    except Exception:  # noqa: BLE001 - a worker without jax still serves fakes
-        pass
+    if spec.renderer != "warp":  # C MuJoCo only: stay off the accelerator (MJX-Warp frames need it)
+        try:
+            import jax
+            jax.config.update("jax_platforms", "cpu")
+        except Exception:  # noqa: BLE001 - a worker without jax still serves fakes
+            pass
     try:
         core = WorkerCore(spec, lane_ids)
         conn.send(("ok", None))
@@ -66,7 +67,7 @@ class ProcessWorker:
         import multiprocessing as mp
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        environ = {**CPU_WORKER_ENV, "OMP_NUM_THREADS": "1"}
+        environ = {**worker_environ(spec.renderer), "OMP_NUM_THREADS": "1"}
         self._proc = ctx.Process(target=_serve, args=(child, spec, list(lane_ids), environ), daemon=True)
         with temporary_environ(environ):    # the child's interpreter starts with these (before it imports jax)
             self._proc.start()

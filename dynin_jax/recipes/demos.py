@@ -75,6 +75,7 @@ class TaskJob:
     backend: str
     only_success: bool
     impl: str = "jax"            # MJX implementation when backend == 'mjx'
+    renderer: str = "auto"       # 'warp' with backend 'c': C physics, MJX-Warp frames (GPU without OpenGL)
 
     @property
     def train_path(self) -> str:
@@ -99,7 +100,8 @@ def collect_one(job: TaskJob) -> dict:
     with DemoWriter(os.path.join(job.root, "demos"), job.suite, format="mcap") as train_w, \
             DemoWriter(os.path.join(job.root, "heldout"), job.suite, format="mcap") as held_w:
         for demo in collect_task(f"{job.suite}/{job.name}", job.episodes, num_envs=job.num_envs,
-                                 image_size=job.image_size, backend=job.backend, impl=job.impl):
+                                 image_size=job.image_size, backend=job.backend, impl=job.impl,
+                                 renderer=job.renderer):
             counts["attempted"] += 1
             counts["success"] += bool(demo.success)
             if job.only_success and not demo.success:
@@ -130,9 +132,10 @@ def collect_many(jobs: list[TaskJob], workers: int) -> list[dict]:
         with ThreadPoolExecutor(min(workers, len(jobs)), thread_name_prefix="collect") as pool:
             return list(pool.map(collect_one, jobs))
     import multiprocessing as mp
-    from dynin_jax.config_variants import CPU_WORKER_ENV, temporary_environ
-    # the workers simulate on CPU (C MuJoCo); keep them off the accelerator the parent may hold
-    with temporary_environ(CPU_WORKER_ENV), mp.get_context("spawn").Pool(workers) as pool:
+    from dynin_jax.config_variants import temporary_environ, worker_environ
+    # the workers simulate on CPU (C MuJoCo); off the accelerator the parent may hold unless they render on it
+    renderer = "warp" if any(j.renderer == "warp" for j in jobs) else "auto"
+    with temporary_environ(worker_environ(renderer)), mp.get_context("spawn").Pool(workers) as pool:
         return pool.map(collect_one, jobs, chunksize=1)
 
 

@@ -217,7 +217,8 @@ class Recipe:
         for suite, index, name, _ in resolve_tasks(self.suites(), c["tasks"]):
             unit = st.Unit(self.root, f"collect/tasks/{suite}__{index}")
             job = TaskJob(suite, index, name, self.root, episodes, heldout, int(c["num_envs"]),
-                          int(c["image_size"]), c["backend"], bool(c["only_success"]), c.get("impl", "jax"))
+                          int(c["image_size"]), c["backend"], bool(c["only_success"]), c.get("impl", "jax"),
+                          c.get("renderer", "auto"))
             inputs = {"job": {k: v for k, v in job.__dict__.items() if k != "root"}}
             if unit.status(inputs) == "done":
                 done[(suite, index)] = unit.marker()["summary"]
@@ -427,7 +428,7 @@ class Recipe:
         suites = [short_name(s) for s in self.suites()]
         for s in e["settings"]:
             unit = st.Unit(self.root, f"evaluate/rollouts/{s['name']}")
-            keys = ("episodes", "num_envs", "envs_per_task", "backend", "impl", "videos", "instructions",
+            keys = ("episodes", "num_envs", "envs_per_task", "backend", "impl", "renderer", "videos", "instructions",
                     "execute_steps", "tau")
             inputs = {**base, "setting": s, **{k: e.get(k) for k in keys}}
             if unit.status(inputs) == "done":
@@ -516,7 +517,8 @@ def eval_kwargs(setting: dict, e: dict, *, checkpoint: str, out: str, suites: li
         "decode": setting["decode"], "tau": setting.get("tau"), "execute_steps": int(e["execute_steps"]),
         "instructions": tuple(t for t in tracks.split(",") if t) if tracks not in ("", "direct") else None,
         "num_envs": int(e["num_envs"]), "envs_per_task": e.get("envs_per_task"), "backend": e["backend"],
-        "impl": e.get("impl", "jax"), "videos": int(e["videos"]), "progress": False,
+        "impl": e.get("impl", "jax"), "renderer": e.get("renderer", "auto"), "videos": int(e["videos"]),
+        "progress": False,
         "workers": int(e.get("workers", 1)), "worker_kind": e.get("worker_kind", "thread")}
 
 

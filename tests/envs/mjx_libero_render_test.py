@@ -82,3 +82,37 @@ def test_warp_and_cpu_renderers_agree_on_object_masks():
     mask_w, mask_c = np.asarray(depth_w["agentview"][0]) < 3.0, depth_c < 3.0
     iou = (mask_w & mask_c).sum() / max((mask_w | mask_c).sum(), 1)
     assert iou > 0.9, iou
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _warp(), reason="MJX-Warp batch renderer needs warp-lang (runs on CPU or CUDA)")
+def test_c_physics_with_the_warp_state_renderer():
+    """backend='c', renderer='warp': the frames of a C state equal the MJX-Warp env's own frames of the same
+    initial state, batches larger than num_envs render in chunks, and bad qpos shapes are named."""
+    kw = dict(cameras=("agentview", "robot0_eye_in_hand"), image_size=64, init="fixed")
+    c_env = mjx_libero.make("libero_spatial/0", num_envs=2, backend="c", renderer="warp", **kw)
+    w_env = mjx_libero.make("libero_spatial/0", num_envs=2, backend="mjx", impl="warp", **kw)
+    keys = jax.random.split(jax.random.key(0), 2)
+    c_state = c_env.reset(keys, init_ids=[0, 1])
+    w_state = w_env.reset(keys, init_ids=[0, 1])
+    c_obs, w_obs = c_env.observe(c_state), w_env.observe(w_state)
+    for k in ("agentview_image", "robot0_eye_in_hand_image"):
+        a, b = np.asarray(c_obs[k]).astype(int), np.asarray(w_obs[k]).astype(int)
+        assert a.shape == (2, 64, 64, 3) and a.std() > 10
+        assert np.abs(a - b).mean() < 1.0, k
+    assert np.abs(np.asarray(c_obs["agentview_image"][0], int) - c_obs["agentview_image"][1]).mean() > 0.5
+    rend = c_env._renderer
+    q = np.asarray(c_state.ro.qpos)
+    three = rend.render_qpos(np.concatenate([q, q[:1]]))["agentview"]    # 3 states, batches of 2
+    np.testing.assert_array_equal(three[:2], np.asarray(c_obs["agentview_image"]))
+    np.testing.assert_array_equal(three[2], three[0])
+    act = np.zeros((2, 7), np.float32)
+    act[:, 2] = 1.0                                                       # move the hand up
+    s2 = c_state
+    for _ in range(5):
+        s2, obs2, *_ = c_env.step(s2, act)
+    assert np.abs(np.asarray(obs2["robot0_eye_in_hand_image"], int) - c_obs["robot0_eye_in_hand_image"]).mean() > 1
+    with pytest.raises(ValueError, match=r"qpos must be float\[K, "):
+        rend.render_qpos(q[:, :3])
+    with pytest.raises(ValueError, match="renderer must be"):
+        mjx_libero.make("libero_spatial/0", renderer="opengl")

@@ -45,6 +45,8 @@ def base(tmp_path, **kw):
     (dict(image_size=1000), r"image_size 1000x1000"),
     (dict(impl="taichi"), r"--impl must be 'jax' or 'warp'"),
     (dict(impl="warp"), r"--impl warp is an MJX implementation"),
+    (dict(renderer="opengl"), r"--renderer must be 'auto', 'cpu' or 'warp'"),
+    (dict(backend="mjx", impl="warp", renderer="cpu"), r"--renderer cpu needs --impl jax"),
 ])
 def test_bad_flags_fail_before_rollout(tmp_path, kw, match):
     env = NoEnv()
@@ -63,12 +65,16 @@ def test_default_env_factory_checks_warp_before_any_env(tmp_path, monkeypatch):
     cfg = base(tmp_path, backend="mjx", impl="warp", perturb="light=1,noise=2")
     conds = config_lib.conditions(cfg)
     monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "warp" else real(n, *a))
-    with pytest.raises(ValueError, match=r"--impl warp needs warp-lang"):
+    with pytest.raises(ValueError, match=r"--impl warp / --renderer warp need warp-lang"):
         DefaultEnvFactory().check(cfg, conds)
+    with pytest.raises(ValueError, match=r"need warp-lang"):   # C physics posed into the MJX-Warp renderer
+        DefaultEnvFactory().check(cfg.replace(backend="c", impl="jax", renderer="warp"), conds)
     monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: object() if n == "warp" else real(n, *a))
     with pytest.raises(ValueError, match=r"families \['light'\] are applied by the CPU renderer only"):
         DefaultEnvFactory().check(cfg, conds)
     DefaultEnvFactory().check(cfg.replace(perturb="noise=2,robot=1"), config_lib.conditions(cfg.replace(perturb="noise=2,robot=1")))
+    with pytest.raises(ValueError, match=r"families \['light'\] are applied by the CPU renderer only"):
+        DefaultEnvFactory().check(cfg.replace(backend="c", impl="jax", renderer="warp"), conds)
     DefaultEnvFactory().check(cfg.replace(impl="jax"), conds)   # the CPU renderer shows every family
 
 

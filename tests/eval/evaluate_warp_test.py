@@ -66,3 +66,39 @@ def test_warp_lanes_in_two_thread_workers(tmp_path):
     s = run_evaluation(cfg)
     assert sorted(t["task"] for t in s["per_task"]) == [0, 1]
     assert all((t["episodes"], t["successes"]) == (2, 2) for t in s["per_task"])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _warp(), reason="renderer='warp' needs warp-lang (pip install 'mujoco-mjx[warp]')")
+def test_c_physics_in_process_workers_with_the_warp_renderer(tmp_path):
+    """sim=hybrid: C MuJoCo lanes in two worker processes render with MJX-Warp (videos included)."""
+    import imageio.v2 as imageio
+    cfg = EvalConfig(out=str(tmp_path / "h"), policy="expert", suites=("spatial",), tasks=(0, 1), episodes=2,
+                     num_envs=4, envs_per_task=2, groups=1, workers=2, worker_kind="process", backend="c",
+                     renderer="warp", videos=1, progress=False)
+    s = run_evaluation(cfg)
+    assert all((t["episodes"], t["successes"]) == (2, 2) for t in s["per_task"])
+    paths = sorted(glob.glob(str(tmp_path / "h" / "videos" / "*" / "*.mp4")))
+    assert len(paths) == 2
+    frames = np.stack(imageio.mimread(paths[0]))
+    assert frames.shape[1:] == (128, 128, 3) and frames[0].std() > 10
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _warp(), reason="renderer='warp' needs warp-lang (pip install 'mujoco-mjx[warp]')")
+def test_hybrid_demo_collection_in_processes_matches_serial(tmp_path):
+    from dynin_jax.envs.mjx_libero import tasks as tasks_lib
+    from dynin_jax.envs.mjx_libero.demo_writer import read_demos
+    from dynin_jax.recipes.demos import TaskJob, collect_many
+
+    def jobs(root):
+        return [TaskJob("libero_spatial", i, tasks_lib.get_task(f"libero_spatial/{i}").name, str(root), 2, 1, 2, 32,
+                        "c", True, "jax", "warp") for i in (0, 1)]
+    serial = collect_many(jobs(tmp_path / "s"), workers=1)
+    procs = collect_many(jobs(tmp_path / "p"), workers=2)
+    assert [r["train"] for r in procs] == [r["train"] for r in serial] == [1, 1]
+    for a, b in zip(jobs(tmp_path / "s"), jobs(tmp_path / "p")):
+        (da,), (db,) = read_demos(a.train_path), read_demos(b.train_path)
+        np.testing.assert_array_equal(da.actions, db.actions)
+        np.testing.assert_array_equal(da.agentview, db.agentview)
+        assert da.agentview.shape[1:] == (32, 32, 3) and da.agentview[0].std() > 5

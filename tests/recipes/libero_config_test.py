@@ -118,3 +118,24 @@ def test_sim_warp_variant_routes_demos_and_rollouts_through_mjx_warp(tmp_path):
     assert job.impl == "warp" and TaskJob("s", 0, "t", "r", 3, 1, 3, 32, "c", True).impl == "jax"
     with pytest.raises(ValueError, match=r"sim='gpu'; expected 'c'"):
         _cfg("sim=gpu")
+
+
+def test_sim_hybrid_variant_runs_c_physics_into_the_warp_renderer(tmp_path):
+    from dynin_jax.eval import EvalConfig
+    from dynin_jax.recipes.libero import eval_kwargs
+    c = _cfg("quick,sim=hybrid")
+    assert (c["collect"]["backend"], c["collect"]["renderer"]) == ("c", "warp")
+    assert c["collect"]["workers"] >= 1 and c["collect"]["num_envs"] == c["collect"]["episodes_per_task"]
+    e = c["evaluate"]
+    kw = eval_kwargs(e["settings"][0], e, checkpoint="ck", out=str(tmp_path), suites=["spatial"], tasks="")
+    cfg = EvalConfig(**kw)
+    assert (cfg.backend, cfg.impl, cfg.renderer, cfg.worker_kind) == ("c", "jax", "warp", "process")
+    assert _cfg("quick")["evaluate"]["renderer"] == "auto"
+
+
+def test_worker_environ_keeps_only_warp_rendering_workers_on_the_accelerator():
+    from dynin_jax.config_variants import worker_environ
+    assert worker_environ()["JAX_PLATFORMS"] == "cpu" and worker_environ("cpu")["CUDA_VISIBLE_DEVICES"] == ""
+    w = worker_environ("warp")
+    assert "JAX_PLATFORMS" not in w and "CUDA_VISIBLE_DEVICES" not in w
+    assert w["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"

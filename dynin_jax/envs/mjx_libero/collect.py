@@ -19,9 +19,9 @@ import numpy as np
 
 
 def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: int, backend: str = "c",
-                 impl: str = "jax", only_success: bool = False, progress=None):
-    """Yields Demo records for init states 0..episodes-1 of one task. backend='mjx' with impl='warp' renders
-    with the MJX-Warp batch renderer (GPU machines without an OpenGL context)."""
+                 impl: str = "jax", only_success: bool = False, progress=None, renderer: str = "auto"):
+    """Yields Demo records for init states 0..episodes-1 of one task. backend='mjx' with impl='warp', or
+    backend='c' with renderer='warp', render with the MJX-Warp batch renderer (GPU machines without OpenGL)."""
     import jax
 
     from .demo_writer import Demo
@@ -32,6 +32,8 @@ def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: in
         ids = np.arange(start, min(start + num_envs, episodes))
         if env is None or env.num_envs != len(ids):
             kw = {"impl": impl} if backend == "mjx" else {}
+            if renderer != "auto":
+                kw["renderer"] = renderer
             env = make(task_name, num_envs=len(ids), backend=backend, init="fixed", **kw,
                        cameras=("agentview", "robot0_eye_in_hand"), image_size=image_size)
             expert = Expert(env)
@@ -81,6 +83,8 @@ def main(argv=None) -> int:
     ap.add_argument("--backend", default="c", choices=("c", "mjx"))
     ap.add_argument("--impl", default="jax", choices=("jax", "warp"),
                     help="MJX implementation with --backend mjx (warp: MJX-Warp physics and batch renderer)")
+    ap.add_argument("--renderer", default="auto", choices=("auto", "cpu", "warp"),
+                    help="warp with --backend c: C physics posed into the MJX-Warp renderer (GPU without OpenGL)")
     ap.add_argument("--only-success", action="store_true", help="drop failed episodes")
     ap.add_argument("--format", default=None, choices=(None, "mcap", "npz"))
     args = ap.parse_args(argv)
@@ -101,7 +105,7 @@ def main(argv=None) -> int:
             ok = n = 0
             for demo in collect_task(task.full_name, args.episodes, num_envs=args.num_envs,
                                      image_size=args.image_size, backend=args.backend, impl=args.impl,
-                                     only_success=args.only_success, progress=bar):
+                                     only_success=args.only_success, progress=bar, renderer=args.renderer):
                 writer.add(demo)
                 ok += demo.success
                 n += 1

@@ -55,7 +55,8 @@ class EnvConfig:
     cameras: tuple = ()                 # subset of scene.CAMERAS rendered into obs every step
     image_size: Any = 128
     image_convention: str = "libero"
-    renderer: str = "auto"              # 'cpu' | 'warp' | 'auto' (warp when impl='warp')
+    renderer: str = "auto"              # 'cpu' | 'warp' | 'auto' (warp when impl='warp'); backend c + warp:
+                                        # C physics posed into the MJX-Warp renderer (GPU without OpenGL)
     settle_steps: int = 10              # no-op steps after a random layout (LIBERO's num_steps_wait)
     perturb: Any = None                 # perturb.Perturbation (or 'camera=2,light=1'); None = LIBERO as is
 
@@ -71,6 +72,8 @@ class Env:
         for c in cfg.cameras:
             if c not in scene.CAMERAS:
                 raise ValueError(f"unknown camera {c!r}; available: {scene.CAMERAS}")
+        if cfg.renderer not in ("auto", "cpu", "warp"):
+            raise ValueError(f"renderer must be 'auto', 'cpu' or 'warp', got {cfg.renderer!r}")
         if cfg.cameras:
             render.check_size(cfg.image_size)
         pert = perturb_lib.parse_perturb(cfg.perturb) if cfg.perturb is not None else None
@@ -104,8 +107,12 @@ class Env:
                     raise NotImplementedError(
                         f"perturbation families {visual} are applied by the CPU renderer only (per-env model "
                         f"overrides); use renderer='cpu' with the MJX backend, or drop them")
-                self._renderer = render.WarpBatchRenderer(self.model, cfg.cameras, cfg.image_size, self.num_envs,
-                                                          cfg.image_convention)
+                if cfg.backend == "c":  # C physics, frames from the MJX-Warp renderer posed by qpos
+                    self._renderer = render.WarpStateRenderer(self.model, cfg.cameras, cfg.image_size,
+                                                              self.num_envs, cfg.image_convention)
+                else:
+                    self._renderer = render.WarpBatchRenderer(self.model, cfg.cameras, cfg.image_size,
+                                                              self.num_envs, cfg.image_convention)
             else:
                 self._renderer = render.CPURenderer(self.model, cfg.cameras, cfg.image_size, cfg.image_convention)
         self._sample_batch = jax.jit(jax.vmap(self._sample))
@@ -316,6 +323,8 @@ class Env:
                 pert = jax.device_get(state.pert)
                 overrides = [self._perturber.overrides(pert, i) for i in range(len(datas))]
             images = self._renderer.render(datas, overrides)
+        elif isinstance(self._renderer, render.WarpStateRenderer):  # pragma: no cover - warp
+            images = self._renderer.render_qpos(np.asarray(state.ro.qpos))
         else:  # pragma: no cover - warp
             images, _ = self._renderer.render(self.physics.m, state.physics)
         if (self._perturber is not None and self.cfg.perturb.noise and state.pert is not None

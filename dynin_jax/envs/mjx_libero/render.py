@@ -188,3 +188,39 @@ class WarpBatchRenderer:  # pragma: no cover - needs warp-lang and a CUDA GPU
         _, depth, d = mjx.render(m, d, rc)
         return {c: mjx.get_depth(rc, cid, depth, depth_scale)[..., 0] * depth_scale
                 for c, cid in zip(self.cameras, self.cam_ids)}, d
+
+
+class WarpStateRenderer:  # pragma: no cover - needs warp-lang (CUDA GPU for speed; runs on CPU, slowly)
+    """C MuJoCo states rendered by the MJX-Warp batch renderer: physics stays on the CPU (C backend), frames
+    come from the accelerator, for GPU machines without OpenGL. Joint positions fix the whole scene pose
+    (no mocap bodies), so qpos is all a frame needs."""
+
+    def __init__(self, model, cameras, size, num_envs, convention="libero"):
+        import jax
+        from mujoco import mjx
+        if model.nmocap:
+            raise NotImplementedError(f"the state renderer poses scenes from qpos only; this model has "
+                                      f"{model.nmocap} mocap bodies")
+        self.n, self.nq = int(num_envs), int(model.nq)
+        self.cameras = tuple(cameras)
+        m = mjx.put_model(model, impl="warp")
+        d0 = mjx.make_data(model, impl="warp", naconmax=48 * self.n, njmax=256)
+        inner = WarpBatchRenderer(model, cameras, size, self.n, convention)
+        self._dtype = np.dtype(d0.qpos.dtype)
+
+        def frames(qpos):
+            d = jax.vmap(lambda q: mjx.forward(m, d0.replace(qpos=q)))(qpos)
+            return inner.render(m, d)[0]
+        self._frames = jax.jit(frames)
+
+    def render_qpos(self, qpos) -> dict:
+        """qpos float[K, nq] (any K: rendered in batches of num_envs) -> {camera: uint8[K, H, W, 3]}."""
+        qpos = np.asarray(qpos, self._dtype)
+        if qpos.ndim != 2 or qpos.shape[1] != self.nq or not len(qpos):
+            raise ValueError(f"qpos must be float[K, {self.nq}] with K >= 1, got {list(qpos.shape)}")
+        k = len(qpos)
+        pad = (-k) % self.n
+        if pad:
+            qpos = np.concatenate([qpos, np.repeat(qpos[-1:], pad, axis=0)])
+        parts = [self._frames(qpos[i:i + self.n]) for i in range(0, len(qpos), self.n)]
+        return {c: np.concatenate([np.asarray(p[c]) for p in parts])[:k] for c in self.cameras}
