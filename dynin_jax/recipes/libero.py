@@ -439,7 +439,7 @@ class Recipe:
             kwargs = eval_kwargs(s, e, checkpoint=self.checkpoint_dir, out=unit.dir, suites=suites,
                                  tasks=self.cfg["collect"]["tasks"])
             policy = self.setting_policy(s)
-            last_s = 0.0
+            last_s = wall_s = 0.0
             for suite in suites:  # one suite per call: tasks resume inside the output dir; time checked between
                 if not self.fits(last_s) or self.remaining_s() <= 0:
                     self.notes["evaluate"] = f"time limit during {s['name']}; run again to continue"
@@ -447,11 +447,14 @@ class Recipe:
                 t_call = time.time()
                 run_evaluation(EvalConfig(**{**kwargs, "suites": (suite,)}), policy=policy)
                 last_s = time.time() - t_call
+                wall_s += last_s
             res = run_evaluation(EvalConfig(**kwargs), policy=policy)  # all suites: aggregates the stored tasks
             path = os.path.join(unit.dir, "results.json")
             if not os.path.exists(path):
                 st.write_json(path, res)
-            short = {k: res.get(k) for k in ("per_suite", "macro_average", "wall_s", "episodes")}
+            # the aggregating call only reads stored tasks: the rollouts' wall time is that of the suite calls
+            # (of this invocation; a setting resumed after a time limit counts its last part)
+            short = {**{k: res.get(k) for k in ("per_suite", "macro_average", "episodes")}, "wall_s": round(wall_s, 2)}
             unit.finish(inputs, [path], short)
             summary["settings"][s["name"]] = short
             outputs.append(path)

@@ -147,7 +147,7 @@ def test_unknown_stage_is_an_error(tmp_path):
 
 # ---- collect for real, with a fake expert --------------------------------------------------------
 def _fake_collect_task(task_name, episodes, *, num_envs, image_size, backend="c", impl="jax", only_success=False,
-                       progress=None):
+                       progress=None, renderer="auto"):
     from dynin_jax.envs.mjx_libero.demo_writer import Demo
     suite, name = task_name.split("/")
     rng = np.random.default_rng(len(name))
