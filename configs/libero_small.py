@@ -134,7 +134,7 @@ def get_config(arg: str = ""):
         c.evaluate.offline.update(samples_per_episode=2, batch=8, decodes=["bl7"], no_cache=False)
 
     if args.get("quick") and not tiny:
-        # One GPU inside one ~30-minute machine hold (the workdir does not outlive it; measured on an H100 with
+        # One GPU inside one ~30-minute machine hold (the workdir does not outlive it; measured on an H200 with
         # sim=warp and suites=spatial+goal, docs/results.md): 24 demos per task (22 + 2 held out), a
         # 150-second tokenizer, 1.5k policy updates, the two BL7 compositions at 12 rollouts per task.
         # Expect lower success than the default.

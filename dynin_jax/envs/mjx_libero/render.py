@@ -45,7 +45,8 @@ def apply_convention(img_nhwc, convention: str):
 
 def _gl_hint() -> str:
     return ("offscreen rendering needs EGL or OSMesa: set MUJOCO_GL=egl (GPU or Mesa llvmpipe) or "
-            "MUJOCO_GL=osmesa (apt-get install libosmesa6) before importing mujoco")
+            "MUJOCO_GL=osmesa (apt-get install libosmesa6) before importing mujoco; without OpenGL, render with "
+            "MJX-Warp: make(..., renderer='warp') (pip install 'mujoco-mjx[warp]'), or evaluate.py --renderer warp")
 
 
 def gl_available() -> bool:
