@@ -219,6 +219,9 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
     if pending:
         lanes_at, ngroups, nworkers = layout(num_lanes, cfg.groups, cfg.workers)
         per_worker = [[i for i, (_, w) in enumerate(lanes_at) if w == k] for k in range(nworkers)]
+        if cfg.worker_kind == "process" and cfg.renderer == "warp" and isinstance(env_factory, DefaultEnvFactory):
+            from dynin_jax.envs.mjx_libero.env import warm_warp_renderer
+            warm_warp_renderer(pending[0].task_name, spec.image_size)
         workers = make_workers(cfg.worker_kind, spec, per_worker)
         try:
             if remote:

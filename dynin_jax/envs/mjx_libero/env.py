@@ -347,6 +347,13 @@ class Env:
         return self._goal(state.ro)
 
 
+def warm_warp_renderer(task_name: str = "libero_spatial/0", image_size=128) -> None:
+    """One C state through the MJX-Warp renderer in this process: fills warp's kernel cache before worker
+    processes start (each would otherwise build the same kernels at the same time, minutes on a fresh machine)."""
+    env = make(task_name, num_envs=1, backend="c", renderer="warp", cameras=("agentview",), image_size=image_size)
+    np.asarray(env.observe(env.reset(jax.random.split(jax.random.key(0), 1), init_ids=[0]))["agentview_image"])
+
+
 @functools.lru_cache(maxsize=16)
 def _compile_with_backgrounds(task, sim):
     """(MjModel, SceneIndex) of the task scene plus the background-perturbation textures (same physics)."""
