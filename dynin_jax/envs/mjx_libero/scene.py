@@ -55,6 +55,8 @@ class SimConfig:
     max_contact_points: int = 48
     max_geom_pairs: int = 24
     cone: str = "pyramidal"
+    visual: str = "primitive"   # robot visuals: 'primitive' | 'robosuite' (the meshes of an installed robosuite)
+    mesh_root: str = ""         # with 'robosuite': a robosuite package folder (default: the installed one)
 
     @classmethod
     def libero(cls) -> "SimConfig":
@@ -82,7 +84,11 @@ def region_world(task: TaskSpec, region_name: str):
 
 def build_xml(task: TaskSpec, sim: SimConfig = SimConfig()) -> str:
     sc = SCENES[task.scene]
-    arm_xml, act_xml = robot.panda_xml(sc["robot_base"], pedestal=sc["pedestal"])
+    if sim.visual not in ("primitive", "robosuite"):
+        raise ValueError(f"SimConfig.visual must be 'primitive' or 'robosuite', got {sim.visual!r}")
+    meshes = sim.visual == "robosuite"
+    mesh_assets = robot.mesh_assets_xml(robot.robosuite_assets(sim.mesh_root)) if meshes else ""
+    arm_xml, act_xml = robot.panda_xml(sc["robot_base"], pedestal=sc["pedestal"], meshes=meshes)
     env = obj_lib.ENV_COLLIDE
     world = ""
     tab = sc["table"]
@@ -150,6 +156,7 @@ def build_xml(task: TaskSpec, sim: SimConfig = SimConfig()) -> str:
     <material name="floor_mat" texture="floor_tex" texrepeat="8 8"/>
     <texture name="table_tex" type="2d" builtin="flat" rgb1="0.62 0.48 0.34" width="8" height="8"/>
     <material name="table_mat" texture="table_tex" rgba="0.62 0.48 0.34 1"/>
+    {mesh_assets}
   </asset>
   <worldbody>{arm_xml}{world}</worldbody>
   <actuator>{act_xml}</actuator>
