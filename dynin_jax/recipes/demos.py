@@ -123,8 +123,8 @@ def collect_one(job: TaskJob) -> dict:
 
 def collect_many(jobs: list[TaskJob], workers: int) -> list[dict]:
     """collect_one over jobs: C MuJoCo in `workers` spawned processes when > 1 (JAX does not survive fork);
-    MJX in `workers` threads of this process (the accelerator's; one task's compilation and shard encoding
-    overlap the others' steps, which dominate little at demo batch sizes)."""
+    MJX in `workers` threads of this process, the accelerator's (at demo batch sizes a task's setup, compilation
+    and shard encoding outweigh its steps; threads overlap them)."""
     if workers <= 1 or len(jobs) <= 1:
         return [collect_one(j) for j in jobs]
     if any(j.backend == "mjx" for j in jobs):
