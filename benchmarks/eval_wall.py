@@ -102,6 +102,7 @@ def run_once(label: str, cfg, env_factory=None, policy=None) -> dict:
 
 
 def main(argv=None) -> int:
+    from dynin_jax.envs.mjx_libero.render import RENDERERS
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", default="fake", choices=("fake", "expert", "random", "checkpoint"))
     ap.add_argument("--checkpoint")
@@ -118,7 +119,7 @@ def main(argv=None) -> int:
     ap.add_argument("--worker-kind", default="thread", choices=("thread", "process"))
     ap.add_argument("--backend", default="c")
     ap.add_argument("--impl", default="jax", help="--backend mjx: jax | warp (MJX-Warp physics + batch renderer)")
-    ap.add_argument("--renderer", default="auto", choices=("auto", "cpu", "warp"),
+    ap.add_argument("--renderer", default="auto", choices=RENDERERS,
                     help="warp with --backend c: C MuJoCo workers posed into the MJX-Warp renderer")
     ap.add_argument("--execute-steps", type=int)
     ap.add_argument("--composition")

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from dynin_jax.envs.mjx_libero.render import RENDERERS
 from dynin_jax.eval.config import NUM_INIT_STATES, EvalConfig, read_json_list
 
 EXAMPLES = """examples:
@@ -56,7 +57,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--backend", default="c", choices=("c", "mjx"))
     run.add_argument("--impl", default="jax", choices=("jax", "warp"),
                      help="MJX implementation with --backend mjx; warp also renders with the MJX-Warp batch renderer")
-    run.add_argument("--renderer", default="auto", choices=("auto", "cpu", "warp"),
+    run.add_argument("--renderer", default="auto", choices=RENDERERS,
                      help="auto: CPU (OpenGL) renderer, MJX-Warp's with --impl warp; warp with --backend c: C MuJoCo "
                           "physics posed into the MJX-Warp renderer (GPU machines without OpenGL; process workers "
                           "share the GPU)")

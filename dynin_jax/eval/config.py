@@ -275,7 +275,8 @@ def validate(cfg: EvalConfig) -> None:
         raise ValueError(f"--impl must be 'jax' or 'warp', got {cfg.impl!r}")
     if cfg.impl == "warp" and cfg.backend != "mjx":
         raise ValueError("--impl warp is an MJX implementation: use it with --backend mjx")
-    if cfg.renderer not in ("auto", "cpu", "warp"):
+    from dynin_jax.envs.mjx_libero.render import RENDERERS
+    if cfg.renderer not in RENDERERS:
         raise ValueError(f"--renderer must be 'auto', 'cpu' or 'warp', got {cfg.renderer!r}")
     if cfg.renderer == "cpu" and cfg.impl == "warp":
         raise ValueError("--impl warp renders with the MJX-Warp renderer; --renderer cpu needs --impl jax or --backend c")

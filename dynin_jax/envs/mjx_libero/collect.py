@@ -17,6 +17,8 @@ import time
 
 import numpy as np
 
+from .render import RENDERERS
+
 
 def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: int, backend: str = "c",
                  impl: str = "jax", only_success: bool = False, progress=None, renderer: str = "auto"):
@@ -83,7 +85,7 @@ def main(argv=None) -> int:
     ap.add_argument("--backend", default="c", choices=("c", "mjx"))
     ap.add_argument("--impl", default="jax", choices=("jax", "warp"),
                     help="MJX implementation with --backend mjx (warp: MJX-Warp physics and batch renderer)")
-    ap.add_argument("--renderer", default="auto", choices=("auto", "cpu", "warp"),
+    ap.add_argument("--renderer", default="auto", choices=RENDERERS,
                     help="warp with --backend c: C physics posed into the MJX-Warp renderer (GPU without OpenGL)")
     ap.add_argument("--only-success", action="store_true", help="drop failed episodes")
     ap.add_argument("--format", default=None, choices=(None, "mcap", "npz"))

@@ -72,7 +72,7 @@ class Env:
         for c in cfg.cameras:
             if c not in scene.CAMERAS:
                 raise ValueError(f"unknown camera {c!r}; available: {scene.CAMERAS}")
-        if cfg.renderer not in ("auto", "cpu", "warp"):
+        if cfg.renderer not in render.RENDERERS:
             raise ValueError(f"renderer must be 'auto', 'cpu' or 'warp', got {cfg.renderer!r}")
         if cfg.cameras:
             render.check_size(cfg.image_size)

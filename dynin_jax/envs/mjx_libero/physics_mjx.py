@@ -19,6 +19,11 @@ from . import controller
 from .readout import Readout
 
 
+def warp_data_sizes(num_envs: int) -> dict:
+    """mjx.make_data buffer sizes for impl='warp': contacts for all worlds, constraint rows per world."""
+    return dict(naconmax=48 * num_envs, njmax=256)
+
+
 def warp_available() -> bool:
     try:
         import warp  # noqa: F401
@@ -35,9 +40,7 @@ class MJXPhysics:
             raise ValueError("impl='warp' needs warp-lang (pip install 'mujoco-mjx[warp]') and a CUDA GPU")
         self.m_host, self.idx, self.sim, self.impl, self.num_envs = model, index, sim, impl, num_envs
         self.pairs = np.asarray(contact_pairs, dtype=np.int32).reshape(-1, 2)
-        kw = {}
-        if impl == "warp":
-            kw = dict(naconmax=48 * num_envs, njmax=256)
+        kw = warp_data_sizes(num_envs) if impl == "warp" else {}
         self.m = mjx.put_model(model, impl=impl)
         self._data0 = mjx.make_data(model, impl=impl, **kw)
         self._geom_entity = jnp.asarray(index.geom_entity)

@@ -15,6 +15,8 @@ import os
 
 import numpy as np
 
+RENDERERS = ("auto", "cpu", "warp")  # EnvConfig.renderer / --renderer
+
 CONVENTIONS = ("libero", "upright", "opengl")
 MAX_SIZE = 512          # the scene's offscreen buffer (visual/global offwidth, offheight)
 MIN_SIZE = 16
@@ -205,7 +207,8 @@ class WarpStateRenderer:  # pragma: no cover - needs warp-lang (CUDA GPU for spe
         self.n, self.nq = int(num_envs), int(model.nq)
         self.cameras = tuple(cameras)
         m = mjx.put_model(model, impl="warp")
-        d0 = mjx.make_data(model, impl="warp", naconmax=48 * self.n, njmax=256)
+        from .physics_mjx import warp_data_sizes
+        d0 = mjx.make_data(model, impl="warp", **warp_data_sizes(self.n))
         inner = WarpBatchRenderer(model, cameras, size, self.n, convention)
         self._dtype = np.dtype(d0.qpos.dtype)
 

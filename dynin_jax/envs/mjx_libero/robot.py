@@ -106,7 +106,7 @@ def _fmt(v) -> str:
     return " ".join(f"{float(x):.6g}" for x in v)
 
 
-def _bones(body: str, rgba: str, meshes: bool = False) -> str:
+def _link_visuals(body: str, rgba: str, meshes: bool = False) -> str:
     if meshes:
         return _mesh_geoms(body)
     return "".join(
@@ -144,7 +144,7 @@ def panda_xml(base_pos, *, pedestal: bool, meshes: bool = False) -> tuple[str, s
     references the robosuite meshes of `mesh_assets_xml` instead of the primitive visuals."""
     rgba = "0.95 0.95 0.95 1"
     xml = f'<body name="link0" pos="{_fmt(base_pos)}">'
-    xml += '<inertial pos="0 0 0.05" mass="4" diaginertia="0.4 0.4 0.4"/>' + _bones("link0", rgba, meshes)
+    xml += '<inertial pos="0 0 0.05" mass="4" diaginertia="0.4 0.4 0.4"/>' + _link_visuals("link0", rgba, meshes)
     if pedestal:
         xml += ('<geom type="cylinder" size="0.18 0.45" pos="-0.02 0 -0.46" contype="0" conaffinity="0" '
                 'group="1" rgba="0.2 0.2 0.2 1" mass="0"/>')
@@ -154,7 +154,7 @@ def panda_xml(base_pos, *, pedestal: bool, meshes: bool = False) -> tuple[str, s
         xml += (f'<body name="{name}" pos="{_fmt(pos)}" quat="{_fmt(quat)}">'
                 f'<inertial pos="{_fmt(ipos)}" mass="{mass}" diaginertia="{inertia} {inertia} {inertia}"/>'
                 f'<joint name="{ARM_JOINTS[i]}" axis="0 0 1" range="{lo} {hi}" damping="{JOINT_DAMPING[i]}"/>'
-                + _bones(name, rgba, meshes))
+                + _link_visuals(name, rgba, meshes))
         closing += "</body>"
     xml += _hand_xml(meshes) + closing + "</body>"
     act = "".join(f'<motor name="torq_j{i + 1}" joint="{j}" ctrlrange="{-t} {t}"/>'
