@@ -347,9 +347,16 @@ class Env:
         return self._goal(state.ro)
 
 
+_WARMED = set()
+
+
 def warm_warp_renderer(task_name: str = "libero_spatial/0", image_size=128) -> None:
     """One C state through the MJX-Warp renderer in this process: fills warp's kernel cache before worker
-    processes start (each would otherwise build the same kernels at the same time, minutes on a fresh machine)."""
+    processes start (each would otherwise build the same kernels at the same time, minutes on a fresh machine).
+    Once per process and image size: the cache is on disk, and each extra renderer is GPU work for nothing."""
+    if image_size in _WARMED:
+        return
+    _WARMED.add(image_size)
     env = make(task_name, num_envs=1, backend="c", renderer="warp", cameras=("agentview",), image_size=image_size)
     np.asarray(env.observe(env.reset(jax.random.split(jax.random.key(0), 1), init_ids=[0]))["agentview_image"])
 

@@ -24,6 +24,23 @@ def warp_data_sizes(num_envs: int) -> dict:
     return dict(naconmax=48 * num_envs, njmax=256)
 
 
+GRAPH_MODES = ("warp", "warp_staged", "warp_staged_ex", "jax", "none")
+
+
+def put_model_warp(model):
+    """mjx.put_model(model, impl='warp') with the CUDA-graph mode from $DYNIN_WARP_GRAPH_MODE (default 'warp',
+    MJX's own default). 'none' launches the kernels without graph capture: the way out when Warp's capture
+    fails inside a process ("Warp error: unknown stream"), at some launch overhead per call."""
+    import os
+    name = os.environ.get("DYNIN_WARP_GRAPH_MODE", "warp").strip().lower()
+    if name not in GRAPH_MODES:
+        raise ValueError(f"DYNIN_WARP_GRAPH_MODE must be one of {GRAPH_MODES}, got {name!r}")
+    if name == "warp":
+        return mjx.put_model(model, impl="warp")
+    import warp as wp
+    return mjx.put_model(model, impl="warp", graph_mode=getattr(wp.JaxCallableGraphMode, name.upper()))
+
+
 def warp_available() -> bool:
     try:
         import warp  # noqa: F401
@@ -41,7 +58,7 @@ class MJXPhysics:
         self.m_host, self.idx, self.sim, self.impl, self.num_envs = model, index, sim, impl, num_envs
         self.pairs = np.asarray(contact_pairs, dtype=np.int32).reshape(-1, 2)
         kw = warp_data_sizes(num_envs) if impl == "warp" else {}
-        self.m = mjx.put_model(model, impl=impl)
+        self.m = put_model_warp(model) if impl == "warp" else mjx.put_model(model, impl=impl)
         self._data0 = mjx.make_data(model, impl=impl, **kw)
         self._geom_entity = jnp.asarray(index.geom_entity)
         self._arm_dof = jnp.asarray(index.arm_dof)

@@ -206,8 +206,8 @@ class WarpStateRenderer:  # pragma: no cover - needs warp-lang (CUDA GPU for spe
                                       f"{model.nmocap} mocap bodies")
         self.n, self.nq = int(num_envs), int(model.nq)
         self.cameras = tuple(cameras)
-        m = mjx.put_model(model, impl="warp")
-        from .physics_mjx import warp_data_sizes
+        from .physics_mjx import put_model_warp, warp_data_sizes
+        m = put_model_warp(model)
         d0 = mjx.make_data(model, impl="warp", **warp_data_sizes(self.n))
         inner = WarpBatchRenderer(model, cameras, size, self.n, convention)
         self._dtype = np.dtype(d0.qpos.dtype)
