@@ -155,4 +155,18 @@ class PolicyDriver:
             raise ValueError(f"policy.act returned {chunk.shape}, expected [{images.shape[0]}, H, 7]")
         if not np.all(np.isfinite(chunk)):
             raise ValueError("policy.act returned non-finite actions")
-        return np.clip(chunk[:, : self.k], -1.0, 1.0), dict(getattr(p, "last_metrics", {}) or {})
+        return env_chunk(p, chunk[:, : self.k]), dict(getattr(p, "last_metrics", {}) or {})
+
+
+def env_chunk(policy, chunk) -> np.ndarray:
+    """A policy's actions float[..., 7] -> LIBERO env actions in [-1, 1]. Checkpoint policies speak the
+    training data's interface (`action_convention = 'standard'`: gripper in [0, 1], 1 = open), which the
+    env reads with the opposite sign (+1 closes); built-in and fake policies already speak the env's."""
+    chunk = np.asarray(chunk, np.float32)
+    convention = getattr(policy, "action_convention", "env")
+    if convention == "standard":
+        from dynin_jax.envs.mjx_libero.controller import env_actions_from_standard
+        chunk = env_actions_from_standard(chunk)
+    elif convention != "env":
+        raise ValueError(f"policy.action_convention must be 'standard' or 'env', got {convention!r}")
+    return np.clip(chunk, -1.0, 1.0)

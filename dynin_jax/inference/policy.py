@@ -92,6 +92,10 @@ class ExecutionSettings:
 class Policy:
     """Composition + tokenizers + action statistics around one set of parameters (see module doc)."""
 
+    # act() returns the common action interface of the training data (SPEC section 3: gripper absolute in
+    # [0, 1], 1 = open); an environment with another convention converts at its boundary.
+    action_convention = "standard"
+
     def __init__(self, params, graphdef, space: TokenSpace, train_cfg, action_stats: ActionStats, *,
                  composition: str = DEFAULT_COMPOSITION, decode: DecodeSettings | None = None,
                  rerank: RerankSettings | None = None, execution: ExecutionSettings | None = None,

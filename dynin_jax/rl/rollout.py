@@ -25,6 +25,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from dynin_jax.envs.mjx_libero.controller import env_actions_from_standard
+
 
 @dataclasses.dataclass(frozen=True)
 class RewardConfig:
@@ -113,7 +115,9 @@ def collect_episodes(policy, env, key, *, reward: RewardConfig, camera: str = "a
         alive = ~done
         if not alive.any():
             break
-        actions = policy.act(_env_image(obs, camera), text, key=jax.random.fold_in(k_act, c))
+        # the policy speaks the training data's interface (gripper 1 = open); the env's gripper +1 closes
+        actions = env_actions_from_standard(policy.act(_env_image(obs, camera), text,
+                                                       key=jax.random.fold_in(k_act, c)))
         out = policy.last_output
         tr = jax.device_get(out.trace)
         evals = np.asarray(out.evals[policy.composer.policy_layout_name])

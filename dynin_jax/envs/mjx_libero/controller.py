@@ -70,6 +70,22 @@ def osc_torques(jac_pos, jac_rot, mass, bias, q, qd, eef_pos, eef_rot, goal_pos,
     return xp.clip(tau, -limit, limit)
 
 
+def standard_from_env_actions(actions) -> np.ndarray:
+    """LIBERO actions float[..., 7] (gripper in [-1, 1], +1 closes) -> the model's common interface
+    (SPEC section 3: gripper absolute in [0, 1], 1 = open); motion channels unchanged."""
+    a = np.array(actions, np.float32, copy=True)
+    a[..., 6] = (1.0 - np.clip(a[..., 6], -1.0, 1.0)) / 2.0
+    return a
+
+
+def env_actions_from_standard(actions) -> np.ndarray:
+    """The inverse: common-interface actions float[..., 7] (gripper in [0, 1], 1 = open) -> LIBERO actions
+    (gripper 1 - 2 g in [-1, 1], +1 closes), what `Env.step` takes."""
+    a = np.array(actions, np.float32, copy=True)
+    a[..., 6] = 1.0 - 2.0 * np.clip(a[..., 6], 0.0, 1.0)
+    return a
+
+
 def gripper_update(g, action_g, substeps: int, cfg: OSCConfig = OSCConfig()):
     """One substep of robosuite's gripper command: g in [-1, 1] (+1 closed) moves toward sign(action)."""
     xp = xpl.namespace(g, action_g)

@@ -18,6 +18,8 @@ import os
 
 import numpy as np
 
+from .controller import env_actions_from_standard, standard_from_env_actions
+
 ROLES = ("primary", "wrist")
 CAMERA_OF_ROLE = {"primary": "agentview", "wrist": "robot0_eye_in_hand"}
 
@@ -52,8 +54,7 @@ class Demo:
 
     def standard_actions(self) -> np.ndarray:
         """float32[T+1, 7]: LIBERO deltas unchanged, gripper mapped to [0, 1] (1 = open); a final no-op."""
-        a = self.actions.astype(np.float32).copy()
-        a[:, 6] = (1.0 - np.clip(a[:, 6], -1.0, 1.0)) / 2.0
+        a = standard_from_env_actions(self.actions)
         last = np.zeros((1, 7), np.float32)
         last[0, 6] = a[-1, 6] if len(a) else 1.0
         return np.concatenate([a, last], 0)
@@ -174,8 +175,7 @@ def read_demos(path: str) -> list[Demo]:
         suite, task = r.meta.get("suite", ""), r.meta.get("task", "")
         for e in range(len(r.episodes)):
             ep = r.read_episode(e)
-            a = ep.actions[:-1].astype(np.float32).copy()
-            a[:, 6] = 1.0 - 2.0 * a[:, 6]
+            a = env_actions_from_standard(ep.actions[:-1])
             prim = np.stack([_decode(b) for b in ep.frames["primary"]])
             wrist = np.stack([_decode(b) for b in ep.frames["wrist"]])
             out.append(Demo(suite, task, ep.instruction, int(init_ids[e]) if e < len(init_ids) else -1,
