@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 from dynin_jax.envs.mjx_libero.render import RENDERERS
 from dynin_jax.eval.config import NUM_INIT_STATES, EvalConfig, read_json_list
@@ -69,6 +70,9 @@ def parser() -> argparse.ArgumentParser:
     out.add_argument("--video-fps", type=int, default=20)
     out.add_argument("--overwrite", action="store_true", help="discard finished tasks in --out")
     out.add_argument("--no-progress", action="store_true")
+    out.add_argument("--time-limit-s", type=float, default=0.0,
+                     help="start no task after this many seconds (tasks in flight finish; rerun to resume); exit "
+                          "code 3 while tasks are left")
     return ap
 
 
@@ -84,7 +88,8 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         num_envs=args.num_envs, envs_per_task=args.envs_per_task, groups=args.groups, workers=args.workers,
         worker_kind=args.worker_kind, backend=args.backend, impl=args.impl, renderer=args.renderer,
         image_size=args.image_size,
-        videos=args.videos, video_fps=args.video_fps, seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress)
+        videos=args.videos, video_fps=args.video_fps, seed=args.seed, overwrite=args.overwrite, progress=not args.no_progress,
+        deadline_unix=time.time() + args.time_limit_s if args.time_limit_s > 0 else 0.0)
 
 
 def main(argv=None, **run_kw) -> int:
@@ -100,6 +105,9 @@ def main(argv=None, **run_kw) -> int:
     except SetupError as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
+    if summary.get("incomplete"):
+        print(json.dumps(summary))
+        return 3
     brief = {"macro_average": summary["macro_average"], "per_suite": summary["per_suite"],
              "episodes": summary["episodes"], "wall_s": round(summary["wall_s"], 1), "out": cfg.out}
     if summary.get("env_utilisation") is not None:

@@ -62,6 +62,7 @@ class EvalConfig:
     seed: int = 0
     overwrite: bool = False
     progress: bool = True
+    deadline_unix: float = 0.0            # no task starts after this wall-clock time (time.time()); 0 = none
 
     def __post_init__(self):
         # the Python API takes lists or 'a,b' strings too (recipes pass config values straight through)

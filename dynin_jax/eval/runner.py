@@ -225,9 +225,10 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
         workers = make_workers(cfg.worker_kind, spec, per_worker)
         try:
             if remote:
-                _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progress, execute_steps, timing)
+                _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progress, execute_steps, timing,
+                            cfg.deadline_unix)
             else:
-                _run_local(lanes_at, workers, pending, finish, progress, timing)
+                _run_local(lanes_at, workers, pending, finish, progress, timing, cfg.deadline_unix)
         finally:
             for w in workers:
                 w.close()
@@ -235,6 +236,10 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
     else:
         progress.close()
 
+    missing = [u.key for u in all_units if u.key not in results]
+    if missing:  # stopped at cfg.deadline_unix: the finished tasks are stored; a rerun resumes
+        return {"incomplete": True, "tasks_done": len(all_units) - len(missing), "tasks_total": len(all_units),
+                "wall_s": time.perf_counter() - t_start, "out": cfg.out}
     ordered = {u.key: results[u.key] for u in all_units}
     summary = report.summarize(cfg.to_dict(), conds, ordered, time.perf_counter() - t_start,
                                extra={"execute_steps": execute_steps, "lane_size": lsize,
@@ -243,12 +248,16 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
     return summary
 
 
-def _run_local(lanes_at, workers, pending, finish, progress, timing):
+def _past(deadline_unix: float) -> bool:
+    return deadline_unix > 0 and time.time() >= deadline_unix
+
+
+def _run_local(lanes_at, workers, pending, finish, progress, timing, deadline_unix=0.0):
     queue = collections.deque(pending)
     futures: dict[cf.Future, tuple[int, Unit]] = {}
 
     def submit(lane):
-        if queue:
+        if queue and not _past(deadline_unix):
             u = queue.popleft()
             futures[workers[lanes_at[lane][1]].submit("run_unit", lane, u)] = (lane, u)
 
@@ -266,7 +275,8 @@ def _run_local(lanes_at, workers, pending, finish, progress, timing):
             submit(lane)
 
 
-def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progress, execute_steps, timing):
+def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progress, execute_steps, timing,
+                deadline_unix=0.0):
     from dynin_jax.eval.policies import PolicyDriver
     queue = collections.deque(pending)
     lanes: list[_LaneView] = []
@@ -287,7 +297,7 @@ def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progr
     def assign(lane: _LaneView):
         lane.unit, lane.images = None, None
         lane.queries = collections.defaultdict(list)
-        if queue:
+        if queue and not _past(deadline_unix):
             lane.unit = queue.popleft()
             futures[lane.id] = workers[lane.worker].submit("start_unit", lane.id, lane.unit)
 

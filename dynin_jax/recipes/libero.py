@@ -34,6 +34,7 @@ STAGES = ("collect", "tokenizer", "train", "evaluate", "report")
 ADDITIVE = {"collect": {"tasks"}, "tokenizer": set(), "train": set(), "evaluate": {"settings", "offline"},
             "report": {"report", "collect", "tokenizer", "train", "evaluate", "evaluate_units"}}
 INCOMPLETE = 3
+REPORT_MARGIN_S = 15.0  # rollouts start no task this close to the limit (the report still fits)
 TRAIN_MARGIN_S = 20.0  # the train loop stops at a wall-clock deadline (after its final save) this long before the limit
 log = logging.getLogger("dynin_jax.recipes.libero")
 
@@ -439,21 +440,22 @@ class Recipe:
             kwargs = eval_kwargs(s, e, checkpoint=self.checkpoint_dir, out=unit.dir, suites=suites,
                                  tasks=self.cfg["collect"]["tasks"])
             policy = self.setting_policy(s)
-            last_s = wall_s = 0.0
-            for suite in suites:  # one suite per call: tasks resume inside the output dir; time checked between
-                if not self.fits(last_s) or self.remaining_s() <= 0:
-                    self.notes["evaluate"] = f"time limit during {s['name']}; run again to continue"
-                    return False, {}, []
-                t_call = time.time()
-                run_evaluation(EvalConfig(**{**kwargs, "suites": (suite,)}), policy=policy)
-                last_s = time.time() - t_call
-                wall_s += last_s
-            res = run_evaluation(EvalConfig(**kwargs), policy=policy)  # all suites: aggregates the stored tasks
+            if self.remaining_s() <= REPORT_MARGIN_S:
+                self.notes["evaluate"] = f"time limit before {s['name']}; run again to continue"
+                return False, {}, []
+            if self.remaining_s() < float("inf"):  # every suite's tasks in flight at once; none starts late
+                kwargs["deadline_unix"] = time.time() + self.remaining_s() - REPORT_MARGIN_S
+            t_call = time.time()
+            res = run_evaluation(EvalConfig(**kwargs), policy=policy)
+            wall_s = time.time() - t_call
+            if res.get("incomplete"):
+                self.notes["evaluate"] = (f"time limit during {s['name']} ({res['tasks_done']} / {res['tasks_total']} "
+                                          f"tasks stored); run again to continue")
+                return False, {}, []
             path = os.path.join(unit.dir, "results.json")
             if not os.path.exists(path):
                 st.write_json(path, res)
-            # the aggregating call only reads stored tasks: the rollouts' wall time is that of the suite calls
-            # (of this invocation; a setting resumed after a time limit counts its last part)
+            # a setting resumed after a time limit counts the wall time of its last part
             short = {**{k: res.get(k) for k in ("per_suite", "macro_average", "episodes")}, "wall_s": round(wall_s, 2)}
             unit.finish(inputs, [path], short)
             summary["settings"][s["name"]] = short
