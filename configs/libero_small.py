@@ -134,10 +134,10 @@ def get_config(arg: str = ""):
         c.evaluate.offline.update(samples_per_episode=2, batch=8, decodes=["bl7"], no_cache=False)
 
     if args.get("quick") and not tiny:
-        # One GPU inside one ~30-minute machine hold (the workdir does not outlive it; measured on an H200 with
-        # sim=warp and suites=spatial+goal, docs/results.md): 24 demos per task (22 + 2 held out), a
-        # 150-second tokenizer, 1.5k policy updates, the two BL7 compositions at 12 rollouts per task.
-        # Expect lower success than the default.
+        # One GPU inside one ~30-minute machine hold (the workdir does not outlive it). Measured on an H200
+        # with sim=hybrid, all four suites (docs/results.md): collect 343 s, tokenizer 176 s, 4.6 updates/s
+        # plus ~100 s init/compile/saves. 24 demos per task (22 + 2 held out), a 150-second tokenizer, 1.5k
+        # policy updates, the two BL7 compositions at 12 rollouts per task. Expect lower success than the default.
         c.collect.update(episodes_per_task=24, heldout_per_task=2, num_envs=8)
         c.tokenizer.update(max_frames=20000)
         c.tokenizer.config.run.update(time_limit_s=150.0)
