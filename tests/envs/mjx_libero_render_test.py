@@ -116,3 +116,17 @@ def test_c_physics_with_the_warp_state_renderer():
         rend.render_qpos(q[:, :3])
     with pytest.raises(ValueError, match="renderer must be"):
         mjx_libero.make("libero_spatial/0", renderer="opengl")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _warp(), reason="MJX-Warp batch renderer needs warp-lang (runs on CPU or CUDA)")
+def test_warp_graph_mode_none_renders_the_same_frames(monkeypatch):
+    """DYNIN_WARP_GRAPH_MODE=none (no CUDA-graph capture) changes how kernels launch, not what they draw."""
+    kw = dict(cameras=("agentview",), image_size=32, init="fixed")
+    frames = {}
+    for mode in ("warp", "none"):
+        monkeypatch.setenv("DYNIN_WARP_GRAPH_MODE", mode)
+        env = mjx_libero.make("libero_spatial/0", num_envs=1, backend="c", renderer="warp", **kw)
+        frames[mode] = np.asarray(env.observe(env.reset(jax.random.key(0), init_ids=[0]))["agentview_image"])
+    assert frames["warp"].std() > 10
+    np.testing.assert_array_equal(frames["none"], frames["warp"])
