@@ -18,7 +18,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 CFG = os.path.join(ROOT, "configs", "libero_small.py")
 
 
-def test_tiny_recipe_end_to_end_and_resume(tmp_path):
+def test_tiny_recipe_end_to_end_and_resume(tmp_path, monkeypatch):
     cfg = load_config(CFG + ":tiny")
     root = str(tmp_path / "run")
     status = run_recipe(cfg, root)
@@ -46,6 +46,21 @@ def test_tiny_recipe_end_to_end_and_resume(tmp_path):
     # resume: everything skipped, no work
     again = run_recipe(cfg, root)
     assert all(v == "skipped" for v in again.values())
+
+    # rollouts under a time limit: past the eval deadline no task starts; the stage says so and a rerun finishes
+    from dynin_jax.eval import runner
+    real_past = runner._past
+    first = cfg["evaluate"]["settings"][0]["name"]
+    table = json.load(open(os.path.join(root, "evaluate", "rollouts", first, "results.json")))["per_task"]
+    monkeypatch.setattr(runner, "_past", lambda d: d > 0)
+    r = Recipe(cfg, root, time_limit_s=3600.0)
+    cut = r.run(stages=["evaluate"], restart=["evaluate"])
+    assert cut == {"evaluate": "incomplete"} and r.notes["evaluate"].startswith(f"time limit during {first} (0 / ")
+    monkeypatch.setattr(runner, "_past", real_past)
+    assert Recipe(cfg, root, time_limit_s=3600.0).run(stages=["evaluate"]) == {"evaluate": "ran"}
+    again = json.load(open(os.path.join(root, "evaluate", "rollouts", first, "results.json")))["per_task"]
+    assert [(t["task"], t["successes"], t["episodes"]) for t in again] == \
+        [(t["task"], t["successes"], t["episodes"]) for t in table]
 
     # a corrupted demo shard: the collect stage notices and rebuilds only that task
     shard = st.Unit(root, "collect/tasks/libero_spatial__0").marker()["outputs"]
