@@ -99,7 +99,7 @@ def get_config(arg: str = ""):
 
     # ---- evaluate: rollouts through dynin_jax.eval.run_evaluation + offline metrics on held-out demos ----
     settings = [_setting(comp, dec, episodes=None if (comp, dec) == ("goal_guided", "bl7") else 20)
-                for comp in ("action_only", "goal_guided") for dec in ("base", "bl7", "bl35")]
+                for comp in ("goal_guided", "action_only") for dec in ("base", "bl7", "bl35")]
     c.evaluate = dict(
         settings=settings, episodes=50, num_envs=50, envs_per_task=None, backend="c", impl="jax", renderer="auto",
         videos=2,
