@@ -86,11 +86,16 @@ def image_decoder(policy):
 
 # ---- the recipe ---------------------------------------------------------------------------------------
 class Recipe:
-    def __init__(self, cfg: dict, workdir: str, *, time_limit_s: float = 0.0):
+    def __init__(self, cfg: dict, workdir: str, *, time_limit_s: float = 0.0, train_budget_s: float = 0.0):
         self.cfg = cfg
         self.root = os.path.abspath(workdir)
         self.t0 = time.time()
         self.time_limit_s = float(time_limit_s or 0.0)
+        # > 0: this invocation trains at most this long, then the train stage is finished at the checkpoint
+        # reached (an early stop the user asks for, e.g. to leave a machine hold's rest to evaluation)
+        self.train_budget_s = float(train_budget_s or 0.0)
+        if self.train_budget_s < 0:
+            raise ValueError(f"train_budget_s={train_budget_s} must be >= 0 (0 = train to run.max_steps)")
         os.makedirs(self.root, exist_ok=True)
         self.notes: dict[str, str] = {}
 
@@ -385,8 +390,13 @@ class Recipe:
         if tc["model"]["attention_impl"] == "cudnn" and jax.default_backend() != "gpu":
             log.warning("attention_impl='cudnn' needs a GPU; using 'xla' on %s", jax.default_backend())
             tc["model"]["attention_impl"] = "xla"
+        limit_deadline = early_deadline = float("inf")
         if self.remaining_s() < float("inf"):  # a deadline: init and compilation count against it too
-            tc["run"]["deadline_unix"] = time.time() + max(self.remaining_s() - TRAIN_MARGIN_S, 1.0)
+            limit_deadline = time.time() + max(self.remaining_s() - TRAIN_MARGIN_S, 1.0)
+        if self.train_budget_s > 0:
+            early_deadline = time.time() + self.train_budget_s
+        if min(limit_deadline, early_deadline) < float("inf"):
+            tc["run"]["deadline_unix"] = min(limit_deadline, early_deadline)
         cfg = config_lib.from_dict(tc)
         st.write_json(os.path.join(self.train_dir, "train_config.json"), tc)
         last = run_train(cfg, self.train_dir)
@@ -395,13 +405,23 @@ class Recipe:
             step = ck.latest_step()
         finally:
             ck.close()
-        if step is None or step < cfg.run.max_steps:
+        stopped_early = None
+        if step is not None and step < cfg.run.max_steps:
+            # the train budget, not the invocation's time limit, ended the loop: accept this checkpoint
+            if early_deadline < limit_deadline and step > 0:
+                stopped_early = f"stopped early by the train budget ({self.train_budget_s:g} s) at step {step} " \
+                                f"of {cfg.run.max_steps}"
+                log.info("train: %s", stopped_early)
+        if step is None or (step < cfg.run.max_steps and stopped_early is None):
             self.notes["train"] = f"time limit: policy at step {step} of {cfg.run.max_steps}"
             return False, {}, []
         from dynin_jax import model as model_lib
         n_params = model_lib.count_params(model_lib.abstract_params(cfg.model_config())[1])
         summary = {"step": int(step), "params": int(n_params), "device": _device(),
                    "last": {k: v for k, v in (last or {}).items() if isinstance(v, (int, float))}}
+        if stopped_early:
+            summary["stopped_early"] = stopped_early
+            self.notes["train"] = stopped_early
         outs = [os.path.join(self.train_dir, "checkpoints", str(step)), os.path.join(self.train_dir, "metrics.jsonl")]
         return True, summary, outs
 
@@ -537,8 +557,8 @@ def _device() -> str:
 
 
 def run_recipe(cfg: dict, workdir: str, *, stages: Sequence[str] = STAGES, restart: Sequence[str] = (),
-               time_limit_s: float = 0.0) -> dict[str, str]:
-    recipe = Recipe(cfg, workdir, time_limit_s=time_limit_s)
+               time_limit_s: float = 0.0, train_budget_s: float = 0.0) -> dict[str, str]:
+    recipe = Recipe(cfg, workdir, time_limit_s=time_limit_s, train_budget_s=train_budget_s)
     status = recipe.run(stages, restart)
     status_notes = dict(recipe.notes)
     st.write_json(os.path.join(recipe.root, "status.json"), {"status": status, "notes": status_notes})
@@ -553,6 +573,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--restart", default="", help="stages to clear and run again (with every later stage)")
     ap.add_argument("--time-limit-s", type=float, default=0.0,
                     help="stop cleanly (resumable) after this many seconds; 0 = no limit")
+    ap.add_argument("--train-budget-s", type=float, default=0.0,
+                    help="train at most this many seconds in this invocation (wall clock from the stage start, init and compilation included), then finish the train stage at the "
+                         "checkpoint reached (before run.max_steps) and go on to evaluation; 0 = train to max_steps")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. --set train.optim.peak_lr=1e-4")
     a = ap.parse_args(list(argv) if argv is not None else None)
@@ -562,7 +585,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     set_gpu_xla_flags()  # before JAX initialises its backend
     cfg = apply_overrides(load_config(a.config), a.set)
     status = run_recipe(cfg, a.workdir, stages=[s for s in a.stages.split(",") if s],
-                        restart=[s for s in a.restart.split(",") if s], time_limit_s=a.time_limit_s)
+                        restart=[s for s in a.restart.split(",") if s], time_limit_s=a.time_limit_s,
+                        train_budget_s=a.train_budget_s)
     print(json.dumps({"workdir": os.path.abspath(a.workdir), "status": status}))
     return 0 if all(v in ("ran", "skipped") for v in status.values()) else INCOMPLETE
 

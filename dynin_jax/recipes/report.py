@@ -214,6 +214,9 @@ def write_report(recipe) -> list[str]:
              + f", bin-MAE beta {o['bin_mae_beta']}, PO goal dropout {o.get('po_goal_dropout', 0)}; "
              f"{tr.get('step', '-')} updates of {tc['data']['batch_size']} examples x {o['requests_per_step']} "
              f"requests, AdamW peak {tc['optim']['peak_lr']}.")
+    if tr.get("stopped_early"):
+        L.append(f"Training was {tr['stopped_early']} (`--train-budget-s`), so the learning-rate schedule, "
+                 f"set for {tc['optim']['total_steps']} steps, did not finish.")
     rows = read_metrics(os.path.join(root, "train", "metrics.jsonl"))
     png = plot_curves(rows, os.path.join(docs, "training_curves.png"))
     if png:

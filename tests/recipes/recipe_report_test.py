@@ -119,3 +119,15 @@ def test_lfq_tokenizer_stage_on_fake_demos(tmp_path, monkeypatch):
     assert v.decode(ids).shape == (2, 32, 32, 3)
     assert r.train_config()["data"]["vision_tokenizer"] == r.tokenizer_dir
     assert Recipe(cfg, str(tmp_path)).run(stages=["tokenizer"]) == {"tokenizer": "skipped"}
+
+
+def test_report_says_when_training_stopped_early(tmp_path):
+    cfg = load_config(CFG + ":tiny")
+    r = _fabricate(str(tmp_path), cfg)
+    note = "stopped early by the train budget (60 s) at step 6 of 8"
+    st.Unit(str(tmp_path), "train").finish({}, [], {"step": 6, "params": 1_000_000, "wall_s": 12.0,
+                                                    "stopped_early": note})
+    assert r.run(stages=["report"]) == {"report": "ran"}
+    md = (tmp_path / "docs" / "results.md").read_text()
+    assert "6 updates of" in md
+    assert f"Training was {note} (`--train-budget-s`)" in md and "set for 8 steps, did not finish" in md
