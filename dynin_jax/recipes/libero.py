@@ -1,7 +1,8 @@
 r"""The LIBERO recipe on mjx_libero (issue 11): collect -> tokenizer -> train -> evaluate -> report.
 
     python -m dynin_jax.recipes.libero --config configs/libero_small.py[:tiny] --workdir DIR \
-        [--stages collect,tokenizer,train,evaluate,report] [--restart train] [--time-limit-s 540]
+        [--stages collect,tokenizer,train,evaluate,report] [--restart train] [--time-limit-s 540] \
+        [--train-budget-s 300]   # end training at the checkpoint reached after 300 s, then evaluate
 
 Every stage is resumable: it is skipped when its done marker (DIR/<stage>/_DONE.json) names the same
 inputs and every output it lists is intact; a stage that crashed or ran out of time runs again and
@@ -10,7 +11,8 @@ inputs differ from the config's stops the run unless `--restart STAGE` (which al
 after it) clears it. Exit status: 0 when every requested stage is done, 3 when some stage is incomplete
 (time limit reached, or the evaluation module is not available yet): run the same command again.
 
-Python: `run_recipe(config_dict, workdir, stages=..., restart=(), time_limit_s=0) -> {stage: status}`.
+Python: `run_recipe(config_dict, workdir, stages=..., restart=(), time_limit_s=0, train_budget_s=0)
+-> {stage: status}`.
 """
 
 from __future__ import annotations
@@ -574,8 +576,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--time-limit-s", type=float, default=0.0,
                     help="stop cleanly (resumable) after this many seconds; 0 = no limit")
     ap.add_argument("--train-budget-s", type=float, default=0.0,
-                    help="train at most this many seconds in this invocation (wall clock from the stage start, init and compilation included), then finish the train stage at the "
-                         "checkpoint reached (before run.max_steps) and go on to evaluation; 0 = train to max_steps")
+                    help="train at most this many seconds in this invocation (wall clock from the stage start, "
+                         "init and compilation included), then finish the train stage at the checkpoint reached "
+                         "(before run.max_steps) and go on to evaluation; 0 = train to max_steps")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. --set train.optim.peak_lr=1e-4")
     a = ap.parse_args(list(argv) if argv is not None else None)
