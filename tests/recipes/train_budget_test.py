@@ -14,8 +14,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 
 class _FakeLoop:
-    def __init__(self, step):
-        self.step, self.deadlines = step, []
+    def __init__(self):
+        self.deadlines = []
 
     def run(self, cfg, workdir):
         self.deadlines.append(cfg.run.deadline_unix)
@@ -41,7 +41,7 @@ def fake_train(monkeypatch):
     import dynin_jax.train.loop as loop_mod
 
     def install(step):
-        loop = _FakeLoop(step)
+        loop = _FakeLoop()
         _FakeCheckpointer.step = step
         monkeypatch.setattr(loop_mod, "run", loop.run)
         monkeypatch.setattr(ck_mod, "Checkpointer", _FakeCheckpointer)
