@@ -408,12 +408,11 @@ class Recipe:
         finally:
             ck.close()
         stopped_early = None
-        if step is not None and step < cfg.run.max_steps:
+        if step is not None and 0 < step < cfg.run.max_steps and early_deadline < limit_deadline:
             # the train budget, not the invocation's time limit, ended the loop: accept this checkpoint
-            if early_deadline < limit_deadline and step > 0:
-                stopped_early = f"stopped early by the train budget ({self.train_budget_s:g} s) at step {step} " \
-                                f"of {cfg.run.max_steps}"
-                log.info("train: %s", stopped_early)
+            stopped_early = f"stopped early by the train budget ({self.train_budget_s:g} s) at step {step} " \
+                            f"of {cfg.run.max_steps}"
+            log.info("train: %s", stopped_early)
         if step is None or (step < cfg.run.max_steps and stopped_early is None):
             self.notes["train"] = f"time limit: policy at step {step} of {cfg.run.max_steps}"
             return False, {}, []

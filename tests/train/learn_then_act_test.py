@@ -5,7 +5,6 @@ when the same checkpoint sees the chunks' images in shuffled order. A mismatch b
 and the policy's query (token offsets, normalization, time-major order, image tokens, instruction bytes) leaves the
 decoded actions near that constant."""
 
-import importlib.util
 import os
 
 import numpy as np
@@ -14,6 +13,7 @@ import pytest
 from dynin_jax.data.synthetic import generate_dataset
 from dynin_jax.inference import DecodeSettings
 from dynin_jax.inference.policy import Policy
+from dynin_jax.recipes.libero import load_config
 from dynin_jax.tokenizers.action import normalize_with_stats
 from dynin_jax.train import config as config_lib
 from dynin_jax.train.loop import run
@@ -23,10 +23,8 @@ EPISODES, STEPS, H = 4, 8, 5
 
 
 def _config(max_steps):
-    spec = importlib.util.spec_from_file_location("stage1_cfg", os.path.join(ROOT, "configs", "stage1_oxe.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    d = mod.get_config("tiny,data=synthetic").to_dict()
+    d = load_config(os.path.join(ROOT, "configs", "stage1_oxe.py") + ":tiny,data=synthetic")
+    d.pop("config_spec")
     d["data"].update(num_episodes=EPISODES, episode_steps=STEPS)
     d["objectives"].update(exposure={"po": 1.0}, lambdas={"po": 1.0}, requests_per_step=1, bin_mae_beta=0.0)
     d["optim"].update(total_steps=max_steps, warmup_steps=5, accum_steps=1, peak_lr=3e-3)
