@@ -139,6 +139,9 @@ class FakePolicy:
         images = np.asarray(images)
         if len(instructions) != len(images):
             raise ValueError("one instruction per image")
+        empty = [i for i, t in enumerate(instructions) if not t]
+        if empty:  # as Policy.act (layouts.instruction_span): every row needs text, idle rows included
+            raise ValueError(f"instructions {empty[:5]} are empty")
         if self.sleep_s:
             time.sleep(self.sleep_s)
         self.calls += 1

@@ -331,7 +331,10 @@ def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progr
                 continue
             images = np.concatenate([lane.images if lane.unit is not None else
                                      np.zeros((lane.size, size, size, 3), np.uint8) for lane in glanes])
-            instr = [x for lane in glanes for x in (lane.instructions if lane.unit is not None else [""] * lane.size)]
+            # idle lanes' rows are decoded and discarded; they borrow a live instruction because real policies
+            # reject empty text (the batch keeps its compiled shape)
+            pad = active[0].instructions[0]
+            instr = [x for lane in glanes for x in (lane.instructions if lane.unit is not None else [pad] * lane.size)]
             chunk, metrics = driver.act(g, images, instr)
             timing["policy_queries"], timing["policy_s"] = driver.calls, driver.seconds
             for lane in active:

@@ -117,3 +117,26 @@ def test_expert_on_the_c_backend_matches_all_at_once(tmp_path):
     assert episodes(s["config"]["out"]) == want
     assert [ok for _, ok, _ in want["libero_spatial__0"]] == [True] * 3
     assert s["live_env_steps"] == ref["live_env_steps"] == sum(st for _, _, st in want["libero_spatial__0"])
+
+
+def test_idle_lanes_are_queried_with_live_text(tmp_path):
+    """A lane whose task ended while another lane of its group runs on stays in the group's batch; the policy
+    (which, like Policy.act, rejects empty instructions) sees only real instructions, and every episode's outcome
+    equals a one-lane evaluation."""
+    kw = dict(suites=("spatial",), tasks=(0, 1, 2, 3), episodes=1)
+    seen = []
+
+    class Recording(FakePolicy):
+        def act(self, images, instructions):
+            seen.append(list(instructions))
+            return super().act(images, instructions)
+
+    ref = run_evaluation(cfg(tmp_path / "ref", num_envs=1, envs_per_task=1, groups=1, workers=1, **kw),
+                         env_factory=FakeEnvFactory(max_steps=12), policy=FakePolicy(horizon=3))
+    s = run_evaluation(cfg(tmp_path / "idle", num_envs=4, envs_per_task=1, groups=1, workers=2, **kw),
+                       env_factory=FakeEnvFactory(max_steps=12), policy=Recording(horizon=3))
+    assert episodes(s["config"]["out"]) == episodes(ref["config"]["out"])
+    steps = sorted(e[0][2] for e in episodes(ref["config"]["out"]).values())
+    assert steps[0] < steps[-1]                                   # lanes do go idle before the last one ends
+    assert all(len(q) == 4 and all(q) for q in seen)
+    assert any(len(set(q)) < 4 for q in seen)                     # the idle rows carry a live lane's text
