@@ -7,10 +7,12 @@ from dynin_jax.train import launch
 
 def test_flags_appended_and_user_flags_win(monkeypatch):
     monkeypatch.setattr(launch, "gpu_present", lambda: True)
-    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_triton_gemm=true --foo=1")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_pipelined_all_gather=false --foo=1")
     assert launch.set_gpu_xla_flags()
     flags = os.environ["XLA_FLAGS"].split()
-    assert "--xla_gpu_enable_triton_gemm=true" in flags and "--xla_gpu_enable_triton_gemm=false" not in flags
+    assert "--xla_gpu_enable_pipelined_all_gather=false" in flags
+    assert "--xla_gpu_enable_pipelined_all_gather=true" not in flags
+    assert not any("triton_gemm" in f for f in flags)  # XLA's default (on) measured faster
     assert "--xla_gpu_enable_latency_hiding_scheduler=true" in flags and "--foo=1" in flags
     launch.set_gpu_xla_flags()
     assert len(os.environ["XLA_FLAGS"].split()) == len(flags)
