@@ -10,10 +10,10 @@ Run (one GPU; each stage resumes, so a killed command is simply run again):
 Variants (comma-separated): `tiny`; `quick` (sized for one GPU machine hold of ~25 min: 24 demos per task, 1.5k
 updates, the two BL7 compositions at 12 rollouts per task); `tokenizer=lfq|color_grid` (tiny default color_grid,
 full lfq); `suites=all|spatial+object|...` (`all` = every suite mjx_libero registers when the recipe runs);
-`tasks=0+3` (task indices per suite); `sim=c|warp|hybrid` (for GPU machines without OpenGL: warp = MJX-Warp
-physics + batch renderer in this process; hybrid = C MuJoCo in one process per core posed into the MJX-Warp
-renderer); `episodes=N` (demos per task incl. held-out); `steps=N` (policy
-updates); `eval_episodes=N` (rollouts per task for every setting). Ablations (issue 11 item 3):
+`tasks=0+3` (task indices per suite); `tok_downsample=8|16` (LFQ downsampling: 256 or 64 image tokens per
+128 px frame); `tok_seconds=N` (tokenizer training wall budget); `sim=c|warp|hybrid` (for GPU machines without
+OpenGL: warp = MJX-Warp physics + batch renderer in this process; hybrid = C MuJoCo in one process per core posed
+into the MJX-Warp renderer); `episodes=N` (demos per task incl. held-out); `steps=N` (policy updates); `eval_episodes=N` (rollouts per task for every setting). Ablations (issue 11 item 3):
 `ablation=po_only` (Policy-only Stage-2 mixture: a new model, use its own --workdir),
 `ablation=no_cache` (adds BL7 rollouts without context reuse), `ablation=tau_sweep` (adds a BL7
 threshold sweep); the last two reuse a trained workdir (its earlier stages are skipped).
@@ -48,7 +48,7 @@ def _setting(composition, decode, episodes=None, **extra):
 
 def get_config(arg: str = ""):
     args = parse_variants(arg, {"tiny", "quick", "tokenizer", "suites", "tasks", "episodes", "steps",
-                                "ablation", "eval_episodes", "sim"})
+                                "ablation", "eval_episodes", "sim", "tok_downsample", "tok_seconds"})
     tiny = bool(args.get("tiny"))
     c = ml_collections.ConfigDict()
     c.name = "libero_small" + ("_tiny" if tiny else "")
@@ -184,6 +184,18 @@ def get_config(arg: str = ""):
         c.evaluate.settings = [dict(s, episodes=None) for s in c.evaluate.settings]
     if c.tokenizer.kind not in ("lfq", "color_grid"):
         raise ValueError(f"tokenizer={c.tokenizer.kind!r}; expected 'lfq' or 'color_grid'")
+    if "tok_downsample" in args:
+        # x16: 64 tokens per 128 px frame instead of 256, so every layout is ~2.3x shorter (30.5 dB held-out
+        # after 300 s on an H100, benchmarks/RESULTS.md issue 4); the colour-grid stand-in follows with patch 16
+        ds = int(args["tok_downsample"])
+        if ds not in (8, 16):
+            raise ValueError(f"tok_downsample={ds}; expected 8 or 16")
+        size = int(c.train.data.image_size)
+        c.tokenizer.config.model.downsample = ds
+        c.tokenizer.patch = ds
+        c.train.layout.image_tokens = (size // ds) ** 2
+    if "tok_seconds" in args:  # tokenizer training budget (wall clock, compilation included)
+        c.tokenizer.config.run.time_limit_s = float(args["tok_seconds"])
 
     ablation = args.get("ablation", "")
     if ablation == "po_only":  # paper Table objective_ablation, first row: Policy-only Stage 2
