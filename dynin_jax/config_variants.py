@@ -53,9 +53,42 @@ CPU_WORKER_ENV = {"JAX_PLATFORMS": "cpu", "XLA_PYTHON_CLIENT_PREALLOCATE": "fals
 GPU_SHARING_WORKER_ENV = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
 
 
-def worker_environ(renderer: str = "auto") -> dict:
-    """Environment of a spawned C MuJoCo worker: off the accelerator unless it renders with MJX-Warp."""
-    return dict(GPU_SHARING_WORKER_ENV if renderer == "warp" else CPU_WORKER_ENV)
+def visible_gpus() -> list[str]:
+    """GPU ids this process may hand to a child, without initialising CUDA: CUDA_VISIBLE_DEVICES when set,
+    else the /dev/nvidiaN device nodes."""
+    import os
+    import re
+    env = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if env is not None:
+        return [x.strip() for x in env.split(",") if x.strip() and x.strip() != "-1"]
+    try:
+        nodes = [n[6:] for n in os.listdir("/dev") if re.fullmatch(r"nvidia\d+", n)]
+    except OSError:
+        return []
+    return sorted(nodes, key=int)
+
+
+def worker_environ(renderer: str = "auto", index: int | None = None) -> dict:
+    """Environment of a spawned C MuJoCo worker: off the accelerator unless it renders with MJX-Warp. A
+    rendering worker with an `index` on a machine with several GPUs sees one of them (round robin), so a
+    hundred workers do not each open a context on every GPU."""
+    env = dict(GPU_SHARING_WORKER_ENV if renderer == "warp" else CPU_WORKER_ENV)
+    if renderer == "warp" and index is not None:
+        gpus = visible_gpus()
+        if len(gpus) > 1:
+            env["CUDA_VISIBLE_DEVICES"] = gpus[int(index) % len(gpus)]
+    return env
+
+
+def pin_worker_gpu(counter, renderer: str) -> None:
+    """multiprocessing.Pool initializer: the n-th pool process takes worker_environ(renderer, n)'s GPU.
+    Runs before the worker's first job, i.e. before CUDA is initialised in it. `counter`: a shared
+    multiprocessing Value('i')."""
+    import os
+    with counter.get_lock():
+        n = counter.value
+        counter.value += 1
+    os.environ.update(worker_environ(renderer, n))
 
 
 class temporary_environ:

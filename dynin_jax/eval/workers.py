@@ -63,11 +63,11 @@ def _serve(conn, spec, lane_ids, environ):
 
 
 class ProcessWorker:
-    def __init__(self, spec: RunSpec, lane_ids):
+    def __init__(self, spec: RunSpec, lane_ids, index: int = 0):
         import multiprocessing as mp
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        environ = {**worker_environ(spec.renderer), "OMP_NUM_THREADS": "1"}
+        environ = {**worker_environ(spec.renderer, index), "OMP_NUM_THREADS": "1"}
         self._proc = ctx.Process(target=_serve, args=(child, spec, list(lane_ids), environ), daemon=True)
         with temporary_environ(environ):    # the child's interpreter starts with these (before it imports jax)
             self._proc.start()
@@ -114,11 +114,10 @@ class ProcessWorker:
 
 
 def make_workers(kind: str, spec: RunSpec, lane_ids_per_worker) -> list:
-    cls = ThreadWorker if kind == "thread" else ProcessWorker
     workers = []
     try:
-        for ids in lane_ids_per_worker:
-            workers.append(cls(spec, ids))
+        for i, ids in enumerate(lane_ids_per_worker):
+            workers.append(ThreadWorker(spec, ids) if kind == "thread" else ProcessWorker(spec, ids, index=i))
     except BaseException:
         for w in workers:
             w.close()

@@ -132,13 +132,15 @@ def collect_many(jobs: list[TaskJob], workers: int) -> list[dict]:
         with ThreadPoolExecutor(min(workers, len(jobs)), thread_name_prefix="collect") as pool:
             return list(pool.map(collect_one, jobs))
     import multiprocessing as mp
-    from dynin_jax.config_variants import temporary_environ, worker_environ
+    from dynin_jax.config_variants import pin_worker_gpu, temporary_environ, worker_environ
     # the workers simulate on CPU (C MuJoCo); off the accelerator the parent may hold unless they render on it
     renderer = "warp" if any(j.renderer == "warp" for j in jobs) else "auto"
     if renderer == "warp":
         from dynin_jax.envs.mjx_libero.env import warm_warp_renderer
         warm_warp_renderer(f"{jobs[0].suite}/{jobs[0].index}", jobs[0].image_size)
-    with temporary_environ(worker_environ(renderer)), mp.get_context("spawn").Pool(workers) as pool:
+    ctx = mp.get_context("spawn")
+    with temporary_environ(worker_environ(renderer)), \
+            ctx.Pool(workers, initializer=pin_worker_gpu, initargs=(ctx.Value("i", 0), renderer)) as pool:
         return pool.map(collect_one, jobs, chunksize=1)
 
 

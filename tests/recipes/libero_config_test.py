@@ -153,3 +153,26 @@ def test_worker_environ_keeps_only_warp_rendering_workers_on_the_accelerator():
     w = worker_environ("warp")
     assert "JAX_PLATFORMS" not in w and "CUDA_VISIBLE_DEVICES" not in w
     assert w["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+
+
+def test_rendering_workers_are_spread_over_the_visible_gpus(monkeypatch):
+    import multiprocessing as mp
+
+    from dynin_jax.config_variants import pin_worker_gpu, visible_gpus, worker_environ
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1,2")
+    assert visible_gpus() == ["0", "1", "2"]
+    assert [worker_environ("warp", i)["CUDA_VISIBLE_DEVICES"] for i in range(5)] == ["0", "1", "2", "0", "1"]
+    assert "CUDA_VISIBLE_DEVICES" not in worker_environ("warp")               # no index: the parent's view
+    assert worker_environ("cpu", 1)["CUDA_VISIBLE_DEVICES"] == ""             # CPU workers stay off GPUs
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "5")
+    assert "CUDA_VISIBLE_DEVICES" not in worker_environ("warp", 3)            # one GPU: nothing to choose
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,7")
+    env = dict(os.environ)
+    monkeypatch.setattr(os, "environ", env)
+    counter = mp.get_context("spawn").Value("i", 0)
+    seen = []
+    for _ in range(3):                                                        # three pool processes start
+        pin_worker_gpu(counter, "warp")
+        seen.append(env["CUDA_VISIBLE_DEVICES"])
+        env["CUDA_VISIBLE_DEVICES"] = "4,7"                                   # each starts from the parent's env
+    assert seen == ["4", "7", "4"] and counter.value == 3
