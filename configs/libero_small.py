@@ -13,7 +13,8 @@ full lfq); `suites=all|spatial+object|...` (`all` = every suite mjx_libero regis
 `tasks=0+3` (task indices per suite); `tok_downsample=8|16` (LFQ downsampling: 256 or 64 image tokens per
 128 px frame); `tok_seconds=N` (tokenizer training wall budget); `sim=c|warp|hybrid` (for GPU machines without
 OpenGL: warp = MJX-Warp physics + batch renderer in this process; hybrid = C MuJoCo in one process per core posed
-into the MJX-Warp renderer); `episodes=N` (demos per task incl. held-out); `steps=N` (policy updates); `eval_episodes=N` (rollouts per task for every setting). Ablations (issue 11 item 3):
+into the MJX-Warp renderer); `episodes=N` (demos per task incl. held-out); `steps=N` (policy updates);
+`eval_episodes=N` (rollouts per task for every setting). Ablations (issue 11 item 3):
 `ablation=po_only` (Policy-only Stage-2 mixture: a new model, use its own --workdir),
 `ablation=no_cache` (adds BL7 rollouts without context reuse), `ablation=tau_sweep` (adds a BL7
 threshold sweep); the last two reuse a trained workdir (its earlier stages are skipped).

@@ -97,7 +97,6 @@ def test_quick_and_eval_episodes_variants():
     assert e["evaluate"]["episodes"] == 7 and all(s["episodes"] is None for s in e["evaluate"]["settings"])
 
 
-
 def test_tok_downsample_and_tok_seconds_variants():
     for variant, tokens in (("tok_downsample=16", 64), ("tok_downsample=8", 256), ("tiny,tok_downsample=16", 4),
                             ("tiny,tokenizer=lfq,tok_downsample=16", 4)):
@@ -110,6 +109,7 @@ def test_tok_downsample_and_tok_seconds_variants():
     assert _cfg("quick,tok_seconds=300")["tokenizer"]["config"]["run"]["time_limit_s"] == 300.0
     with pytest.raises(ValueError, match="tok_downsample=4"):
         _cfg("tok_downsample=4")
+
 
 def test_sim_warp_variant_routes_demos_and_rollouts_through_mjx_warp(tmp_path):
     from dynin_jax.eval import EvalConfig
