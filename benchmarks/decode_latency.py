@@ -33,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from benchmarks.profile_summary import summarize, trace_calls  # noqa: E402
 from dynin_jax import model as model_lib  # noqa: E402
 from dynin_jax.inference import (DecodeSettings, SpanSchedule, build_query, make_decoder,  # noqa: E402
                                  model_backbone, single_layout)
@@ -58,6 +59,13 @@ def timed(fn, repeats: int) -> dict:
         times.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
             "min_ms": float(np.min(times)), "out": out}
+
+
+def profile(args, label: str, fn, **extra) -> None:
+    """With --profile: trace 2 calls of `fn` and emit where the device time went."""
+    if args.profile:
+        path = trace_calls(fn, os.path.join(args.profile, label), calls=2)
+        emit(kind="profile", label=label, **extra, **summarize(path, calls=2))
 
 
 # ---- rates -----------------------------------------------------------------------------------------
@@ -138,6 +146,7 @@ def latency_run(args) -> None:
     for name in args.schedules.split(",") if "decode" in sections else ():
         for cache in caches:
             t = timed(program(presets[name], cache), args.repeats)
+            profile(args, f"{name}_{cache}", program(presets[name], cache))
             evals = float(np.mean(np.asarray(t["out"].evals)))
             emit(kind="decode", schedule=name, cache=cache, evals_per_chunk=evals, query_ms=t["median_ms"],
                  p90_ms=t["p90_ms"], effective_tps=args.chunk / (t["median_ms"] / 1e3),
@@ -155,9 +164,15 @@ def latency_run(args) -> None:
         return
     for cache in caches:
         pts = []
-        for k in (args.chunk, math.ceil(args.chunk / 2), 7, 1):
+        ks = (args.chunk, math.ceil(args.chunk / 2), 7, 1) if args.fixed_k is None else \
+            tuple(int(x) for x in args.fixed_k.split(","))
+        if len(set(ks)) < 2:
+            raise SystemExit(f"--fixed-k {args.fixed_k!r}: the fit needs at least two distinct values")
+        for k in ks:
             t = timed(program(SpanSchedule("base", tokens_per_step=k), cache), args.repeats)
             e = float(np.asarray(t["out"].evals)[0])
+            profile(args, f"fixed_{cache}_e{int(e)}", program(SpanSchedule("base", tokens_per_step=k), cache),
+                    evals=e)
             pts.append((e, t["median_ms"]))
             emit(kind="fixed_evals", cache=cache, tokens_per_step=k, evals=e, query_ms=t["median_ms"],
                  p90_ms=t["p90_ms"])
@@ -243,6 +258,11 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"],
                    help="full-forward attention (default: cudnn on GPU in bf16, else xla)")
+    p.add_argument("--fixed-k", default=None, metavar="K,K,...",
+                   help="tokens per step of the fixed-evaluation programs (default: chunk, chunk/2, 7, 1)")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="also trace 2 calls of every timed decode program into DIR/<label> and print a "
+                        "kernel-time summary (kind=profile)")
     p.add_argument("--context-attention", default="xla", choices=["xla", "cudnn"],
                    help="attention of the cached steps (35 queries x context keys)")
     p.add_argument("--evals", default="35,5.14,1.73", help="evaluation counts to report latency at")

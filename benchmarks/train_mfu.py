@@ -26,6 +26,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import emit, forward_flops, layout_for_seq, random_batch  # noqa: E402
+from benchmarks.profile_summary import summarize, trace_calls  # noqa: E402
 from dynin_jax import model as model_lib  # noqa: E402
 from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, target_vocab_range  # noqa: E402
 from dynin_jax.tokens import TokenSpace  # noqa: E402
@@ -55,6 +56,8 @@ def main():
     p.add_argument("--peak-tflops", type=float, default=989.0, help="dense bf16 peak per device")
     p.add_argument("--objectives", default="po,wm,gp,tu,mixed")
     p.add_argument("--space", default=None, help="token space (default: dynin_omni, tiny for the tiny preset)")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="also trace 2 steps of each objective into DIR/<objective> and print a kernel-time summary")
     args = p.parse_args()
 
     space = TokenSpace.by_name(args.space or ("tiny" if args.preset == "tiny" else "dynin_omni"))
@@ -97,6 +100,10 @@ def main():
               "tokens_per_s": args.batch * L / t, "tflops_per_device": flops[obj] / t / 1e12,
               "mfu": flops[obj] / t / (args.peak_tflops * 1e12),
               "compile_s": compile_s, "times_ms": [round(1e3 * x, 2) for x in times]})
+        if args.profile:
+            path = trace_calls(lambda: fn(params, batches[obj], key, np.int32(0), np.int32(0), w),
+                               os.path.join(args.profile, obj.value), calls=2)
+            emit({**common, "bench": "profile", "objective": obj.value, **summarize(path, calls=2)})
 
     if "mixed" in wanted:
         sched = ObjectiveSchedule({"po": 0.65, "wm": 0.20, "tu": 0.05, "gp": 0.10}, 4)

@@ -1,0 +1,132 @@
+"""How fast do a decode step's weight-bound GEMMs run, and does the weight layout matter? (issue 6)
+
+A cached decode step of the `8b` preset multiplies 35 rows by every layer's weights: 32 layers x
+(q, k, v, o: D x D; gate, up: D x F; down: F x D). At M=35 those GEMMs are bound by weight reads, so
+the step's floor is the weight bytes over the card's bandwidth. This script times that chain of GEMMs
+(no attention, no norms) with the layer weights held four ways, and reports the achieved bandwidth:
+
+- `list`:           one array per layer and matrix (nothing to slice);
+- `stacked_static`: [L, ...] stacked arrays indexed with Python ints (unrolled);
+- `stacked_scan`:   [L, ...] stacked arrays under `lax.scan` (what training and the decoder use);
+- each also inside a `lax.while_loop` of `--loop-steps` iterations that closes over the weights, as the
+  decoder's loop does (`*_in_loop`, time per iteration).
+
+It also counts `copy` instructions in the optimized HLO, since a copy of a weight slice per layer
+would triple the bytes moved.
+
+    python benchmarks/skinny_layers.py                       # tiny CPU shapes
+    python benchmarks/skinny_layers.py --d 4096 --f 12288 --layers 32 --rows 35   # 8b on a GPU
+
+Prints one JSON line per variant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MATS = ("q", "k", "v", "o", "gate", "up", "down")
+
+
+def shapes(d: int, f: int) -> dict[str, tuple[int, int]]:
+    return {"q": (d, d), "k": (d, d), "v": (d, d), "o": (d, d), "gate": (d, f), "up": (d, f), "down": (f, d)}
+
+
+def layer(h, w):
+    """One block's GEMMs: [B, M, D] -> [B, M, D] (every weight read once)."""
+    a = (h @ w["q"] + h @ w["k"] + h @ w["v"]) @ w["o"]
+    m = (jax.nn.silu(h @ w["gate"]) * (h @ w["up"])) @ w["down"]
+    return h + (a + m) * 0.01
+
+
+def chain_list(ws, h):
+    for w in ws:
+        h = layer(h, w)
+    return h
+
+
+def chain_static(ws, h):
+    for i in range(next(iter(ws.values())).shape[0]):
+        h = layer(h, {k: v[i] for k, v in ws.items()})
+    return h
+
+
+def chain_scan(ws, h):
+    return jax.lax.scan(lambda c, w: (layer(c, w), None), h, ws)[0]
+
+
+def in_loop(chain, steps: int):
+    def run(ws, h):
+        return jax.lax.fori_loop(0, steps, lambda i, c: chain(ws, c), h)
+    return run
+
+
+def timed(fn, args, repeats: int) -> float:
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)) * 1e3
+
+
+def hlo_copies(fn, args) -> int:
+    text = fn.lower(*args).compile().as_text()
+    return len(re.findall(r"= [^ ]+ copy\(", text)) + len(re.findall(r"copy-start\(", text))
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--d", type=int, default=64)
+    p.add_argument("--f", type=int, default=192)
+    p.add_argument("--layers", type=int, default=4)
+    p.add_argument("--rows", type=int, default=35)
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--dtype", default="bfloat16")
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--loop-steps", type=int, default=8)
+    p.add_argument("--variants", default="list,stacked_static,stacked_scan")
+    args = p.parse_args(argv)
+    dt = jnp.dtype(args.dtype)
+    sh = shapes(args.d, args.f)
+    wbytes = args.layers * sum(a * b for a, b in sh.values()) * dt.itemsize
+    print(json.dumps({"kind": "setup", "backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
+                      "d": args.d, "f": args.f, "layers": args.layers, "rows": args.rows, "dtype": args.dtype,
+                      "weight_gb": wbytes / 1e9, "jax": jax.__version__}), flush=True)
+    key = jax.random.key(0)
+    h = jax.random.normal(key, (args.batch, args.rows, args.d), dt)
+
+    def make_stacked():
+        ks = jax.random.split(key, len(MATS))
+        return {m: (jax.random.normal(k, (args.layers,) + sh[m], dt) * 0.02) for m, k in zip(MATS, ks)}
+
+    for variant in args.variants.split(","):
+        stacked = make_stacked()
+        if variant == "list":
+            ws = [{m: stacked[m][i] + 0 for m in MATS} for i in range(args.layers)]
+            jax.block_until_ready(ws)
+            del stacked
+            chain = chain_list
+        elif variant in ("stacked_static", "stacked_scan"):
+            ws = stacked
+            chain = chain_static if variant == "stacked_static" else chain_scan
+        else:
+            raise SystemExit(f"unknown variant {variant!r} (list, stacked_static, stacked_scan)")
+        for name, fn, per in ((variant, jax.jit(chain), 1),
+                              (variant + "_in_loop", jax.jit(in_loop(chain, args.loop_steps)), args.loop_steps)):
+            ms = timed(fn, (ws, h), args.repeats) / per
+            print(json.dumps({"kind": "gemm_chain", "variant": name, "ms_per_step": ms,
+                              "achieved_gbs": wbytes / (ms / 1e3) / 1e9, "hlo_copies": hlo_copies(fn, (ws, h))}),
+                  flush=True)
+        del ws
+
+
+if __name__ == "__main__":
+    main()
