@@ -64,8 +64,11 @@ def timed(fn, repeats: int) -> dict:
 def profile(args, label: str, fn, **extra) -> None:
     """With --profile: trace 2 calls of `fn` and emit where the device time went."""
     if args.profile:
-        path = trace_calls(fn, os.path.join(args.profile, label), calls=2)
-        emit(kind="profile", label=label, **extra, **summarize(path, calls=2))
+        try:
+            path = trace_calls(fn, os.path.join(args.profile, label), calls=2)
+            emit(kind="profile", label=label, **extra, **summarize(path, calls=2))
+        except Exception as e:  # a profiler that cannot trace here must not cost the timings
+            emit(kind="profile_error", label=label, error=f"{type(e).__name__}: {e}"[:500])
 
 
 # ---- rates -----------------------------------------------------------------------------------------

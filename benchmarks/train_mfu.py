@@ -101,9 +101,13 @@ def main():
               "mfu": flops[obj] / t / (args.peak_tflops * 1e12),
               "compile_s": compile_s, "times_ms": [round(1e3 * x, 2) for x in times]})
         if args.profile:
-            path = trace_calls(lambda: fn(params, batches[obj], key, np.int32(0), np.int32(0), w),
-                               os.path.join(args.profile, obj.value), calls=2)
-            emit({**common, "bench": "profile", "objective": obj.value, **summarize(path, calls=2)})
+            try:
+                path = trace_calls(lambda: fn(params, batches[obj], key, np.int32(0), np.int32(0), w),
+                                   os.path.join(args.profile, obj.value), calls=2)
+                emit({**common, "bench": "profile", "objective": obj.value, **summarize(path, calls=2)})
+            except Exception as e:  # a profiler that cannot trace here must not cost the timings
+                emit({**common, "bench": "profile_error", "objective": obj.value,
+                      "error": f"{type(e).__name__}: {e}"[:500]})
 
     if "mixed" in wanted:
         sched = ObjectiveSchedule({"po": 0.65, "wm": 0.20, "tu": 0.05, "gp": 0.10}, 4)
