@@ -8,6 +8,8 @@ the step's floor is the weight bytes over the card's bandwidth. This script time
 - `list`:           one array per layer and matrix (nothing to slice);
 - `stacked_static`: [L, ...] stacked arrays indexed with Python ints (unrolled);
 - `stacked_scan`:   [L, ...] stacked arrays under `lax.scan` (what training and the decoder use);
+- `fused_scan`:     [L, ...] stacked under `lax.scan`, with q/k/v in one [D, 3D] matrix and gate/up in one
+  [D, 2F] matrix (fewer, wider GEMMs: at M=35 a D x D GEMM has few output tiles for the card's SMs);
 - each also inside a `lax.while_loop` of `--loop-steps` iterations that closes over the weights, as the
   decoder's loop does (`*_in_loop`, time per iteration).
 
@@ -43,6 +45,26 @@ def layer(h, w):
     a = (h @ w["q"] + h @ w["k"] + h @ w["v"]) @ w["o"]
     m = (jax.nn.silu(h @ w["gate"]) * (h @ w["up"])) @ w["down"]
     return h + (a + m) * 0.01
+
+
+def layer_fused(h, w):
+    """`layer` with q/k/v and gate/up fused: the same bytes in 4 GEMMs instead of 7."""
+    d, f = w["o"].shape[0], w["down"].shape[0]
+    qkv = h @ w["qkv"]
+    a = (qkv[..., :d] + qkv[..., d:2 * d] + qkv[..., 2 * d:]) @ w["o"]
+    gu = h @ w["gate_up"]
+    m = (jax.nn.silu(gu[..., :f]) * gu[..., f:]) @ w["down"]
+    return h + (a + m) * 0.01
+
+
+def fuse(ws):
+    """Stacked q/k/v/gate/up -> stacked qkv [L, D, 3D] and gate_up [L, D, 2F] (o, down kept)."""
+    return {"qkv": jnp.concatenate([ws["q"], ws["k"], ws["v"]], axis=-1), "o": ws["o"],
+            "gate_up": jnp.concatenate([ws["gate"], ws["up"]], axis=-1), "down": ws["down"]}
+
+
+def chain_fused_scan(ws, h):
+    return jax.lax.scan(lambda c, w: (layer_fused(c, w), None), h, ws)[0]
 
 
 def chain_list(ws, h):
@@ -92,7 +114,7 @@ def main(argv=None) -> None:
     p.add_argument("--dtype", default="bfloat16")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--loop-steps", type=int, default=8)
-    p.add_argument("--variants", default="list,stacked_static,stacked_scan")
+    p.add_argument("--variants", default="list,stacked_static,stacked_scan,fused_scan")
     args = p.parse_args(argv)
     dt = jnp.dtype(args.dtype)
     sh = shapes(args.d, args.f)
@@ -117,8 +139,12 @@ def main(argv=None) -> None:
         elif variant in ("stacked_static", "stacked_scan"):
             ws = stacked
             chain = chain_static if variant == "stacked_static" else chain_scan
+        elif variant == "fused_scan":
+            ws = jax.block_until_ready(fuse(stacked))
+            del stacked
+            chain = chain_fused_scan
         else:
-            raise SystemExit(f"unknown variant {variant!r} (list, stacked_static, stacked_scan)")
+            raise SystemExit(f"unknown variant {variant!r} (list, stacked_static, stacked_scan, fused_scan)")
         for name, fn, per in ((variant, jax.jit(chain), 1),
                               (variant + "_in_loop", jax.jit(in_loop(chain, args.loop_steps)), args.loop_steps)):
             ms = timed(fn, (ws, h), args.repeats) / per
