@@ -35,8 +35,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from benchmarks.profile_summary import summarize, trace_calls  # noqa: E402
 from dynin_jax import model as model_lib  # noqa: E402
-from dynin_jax.inference import (DecodeSettings, SpanSchedule, build_query, make_decoder,  # noqa: E402
-                                 model_backbone, single_layout)
+from dynin_jax.inference import (DecodeSettings, SpanSchedule, build_query, fused_decode_params,  # noqa: E402
+                                 make_decoder, model_backbone, single_layout)
 from dynin_jax.inference.layouts import instruction_span  # noqa: E402
 from dynin_jax.objectives import LayoutConfig  # noqa: E402
 from dynin_jax.tokens import Modality, TokenSpace  # noqa: E402
@@ -113,7 +113,7 @@ def latency_run(args) -> None:
     layout = single_layout("po", lc, po_goal=True)
     emit(kind="setup", backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
          preset=args.preset, dtype=args.dtype, attention=impl, scan_layers=not args.unroll_layers,
-         xla_flags=os.environ.get("XLA_FLAGS", ""), context_attention=args.context_attention,
+         fused_projections=args.fused_projections, xla_flags=os.environ.get("XLA_FLAGS", ""), context_attention=args.context_attention,
          seq_len=layout.length, context=layout.length - args.chunk, chunk=args.chunk, batch=args.batch,
          params=cfg.num_params(), jax=jax.__version__)
 
@@ -129,7 +129,10 @@ def latency_run(args) -> None:
              "goal_image": rng.integers(*vis, (args.batch, lc.image_tokens)),
              "instruction": instruction_span([list(range(65, 85))] * args.batch, lc.instruction_len, space)}
     tokens = jnp.asarray(build_query(layout, parts, space, args.batch))
-    backbone = model_backbone(graphdef, context_attention_impl=args.context_attention)
+    backbone = model_backbone(graphdef, context_attention_impl=args.context_attention,
+                              fused_projections=args.fused_projections)
+    if args.fused_projections:  # one copy of the layer weights on the device, in the 4-GEMM layout
+        params = jax.block_until_ready(jax.jit(fused_decode_params)(params))
     key = jax.random.key(0)
     caches = {"both": ("none", "prefix"), "none": ("none",), "prefix": ("prefix",)}[args.cache]
 
@@ -261,6 +264,8 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"],
                    help="full-forward attention (default: cudnn on GPU in bf16, else xla)")
+    p.add_argument("--fused-projections", action="store_true",
+                   help="decode with q/k/v and gate/up fused (model.fuse_projections: 4 GEMMs per layer, not 7)")
     p.add_argument("--fixed-k", default=None, metavar="K,K,...",
                    help="tokens per step of the fixed-evaluation programs (default: chunk, chunk/2, 7, 1)")
     p.add_argument("--profile", default=None, metavar="DIR",

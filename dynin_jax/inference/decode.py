@@ -167,15 +167,32 @@ class Backbone:
     forward_context: Callable[..., jax.Array] | None = None
 
 
-def model_backbone(graphdef, *, context_attention_impl: str | None = None) -> Backbone:
+def model_backbone(graphdef, *, context_attention_impl: str | None = None,
+                   fused_projections: bool = False) -> Backbone:
     """The transformer of `dynin_jax.model` as a Backbone. context_attention_impl: attention kernel of
-    the cached steps (None = the ModelConfig's)."""
+    the cached steps (None = the ModelConfig's). fused_projections: the decoder's params argument is
+    `fused_decode_params(params)` (layer weights in 4 GEMMs per layer instead of 7; same function)."""
+    if fused_projections:
+        return Backbone(
+            forward=lambda p, t: model_lib.forward_with_kv(graphdef, p["state"], t, layers=p["layers"])[0],
+            head=lambda p, h, lo, hi: model_lib.project_logits(p["state"], h, lo, hi),
+            forward_kv=lambda p, t: model_lib.forward_with_kv(graphdef, p["state"], t, layers=p["layers"]),
+            forward_context=lambda p, t, pos, c: model_lib.forward_with_context(
+                graphdef, p["state"], t, c, positions=pos, attention_impl=context_attention_impl,
+                layers=p["layers"])[0])
     return Backbone(
         forward=lambda p, t: model_lib.final_hidden(graphdef, p, t),
         head=model_lib.project_logits,
         forward_kv=lambda p, t: model_lib.forward_with_kv(graphdef, p, t),
         forward_context=lambda p, t, pos, c: model_lib.forward_with_context(
             graphdef, p, t, c, positions=pos, attention_impl=context_attention_impl)[0])
+
+
+def fused_decode_params(params) -> dict:
+    """The params argument of decoders built on `model_backbone(..., fused_projections=True)`:
+    {"state": params without per-layer arrays, "layers": `model_lib.fuse_projections(params)`}.
+    Builds a new copy of the layer weights; drop `params` afterwards to keep one copy on the device."""
+    return {"state": model_lib.without_layer_arrays(params), "layers": model_lib.fuse_projections(params)}
 
 
 class ActionController(Protocol):

@@ -13,15 +13,17 @@ from dynin_jax.model.transformer import (
     final_hidden,
     forward_with_context,
     forward_with_kv,
+    fuse_projections,
     init,
     init_params,
     param_logical_axes,
     project_logits,
+    without_layer_arrays,
 )
 
 __all__ = [
     "KVCache", "PARAM_PATHS", "PRESETS", "REMAT_POLICIES", "ModelConfig", "Transformer", "abstract_params",
     "activation_sharding", "apply", "constrain", "count_params", "final_hidden", "forward_with_context",
-    "forward_with_kv", "init", "init_params", "logical_to_spec", "param_logical_axes", "project_logits",
-    "take_positions",
+    "forward_with_kv", "fuse_projections", "init", "init_params", "logical_to_spec", "param_logical_axes",
+    "project_logits", "take_positions", "without_layer_arrays",
 ]

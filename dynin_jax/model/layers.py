@@ -17,6 +17,9 @@ from dynin_jax.model.partitioning import constrain
 # Per-layer parameter names, in the order of the block (also the keys of the per-layer dict).
 LAYER_PARAMS = ("attn_norm", "q_proj", "k_proj", "v_proj", "attn_out", "ff_norm", "ff_proj", "up_proj",
                 "ff_out")
+# The decoding layout of the same weights (`transformer.fuse_projections`): qkv_proj = [q | k | v] on the
+# output axis, gate_up_proj = [ff_proj | up_proj]; fewer, wider GEMMs for the few rows of a cached step.
+FUSED_LAYER_PARAMS = ("attn_norm", "qkv_proj", "attn_out", "ff_norm", "gate_up_proj", "ff_out")
 
 
 def rms_norm(x: jax.Array, weight: jax.Array, eps: float) -> jax.Array:
@@ -62,9 +65,14 @@ def attention_inputs(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax
     applied to q and k (so k is exactly what a K/V cache stores)."""
     b, l, _ = x_btd.shape
     h = rms_norm(x_btd, layer["attn_norm"], eps)
-    q = _dense(h, layer["q_proj"], "query_proj").reshape(b, l, n_heads, head_dim)
-    k = _dense(h, layer["k_proj"], "key_proj").reshape(b, l, n_heads, head_dim)
-    v = _dense(h, layer["v_proj"], "value_proj").reshape(b, l, n_heads, head_dim)
+    if "qkv_proj" in layer:  # FUSED_LAYER_PARAMS (decoding): one [D, 3A] GEMM instead of three
+        a = n_heads * head_dim
+        qkv = _dense(h, layer["qkv_proj"], "qkv_proj")
+        q, k, v = (qkv[..., i * a:(i + 1) * a].reshape(b, l, n_heads, head_dim) for i in range(3))
+    else:
+        q = _dense(h, layer["q_proj"], "query_proj").reshape(b, l, n_heads, head_dim)
+        k = _dense(h, layer["k_proj"], "key_proj").reshape(b, l, n_heads, head_dim)
+        v = _dense(h, layer["v_proj"], "value_proj").reshape(b, l, n_heads, head_dim)
     return apply_rope(q, cos_blh, sin_blh), apply_rope(k, cos_blh, sin_blh), v
 
 
@@ -77,7 +85,12 @@ def attention_output_and_mlp(x_btd: jax.Array, ctx_btnh: jax.Array, layer: dict[
     x_btd = constrain(x_btd, ("batch", "length", "embed"))
 
     h = rms_norm(x_btd, layer["ff_norm"], eps)
-    act_btf = jax.nn.silu(_dense(h, layer["ff_proj"], "mlpwi_0")) * _dense(h, layer["up_proj"], "mlpwi_1")
+    if "gate_up_proj" in layer:  # FUSED_LAYER_PARAMS: gate and up in one [D, 2F] GEMM
+        gu = _dense(h, layer["gate_up_proj"], "mlpwi")
+        f = gu.shape[-1] // 2
+        act_btf = jax.nn.silu(gu[..., :f]) * gu[..., f:]
+    else:
+        act_btf = jax.nn.silu(_dense(h, layer["ff_proj"], "mlpwi_0")) * _dense(h, layer["up_proj"], "mlpwi_1")
     act_btf = constrain(act_btf, ("batch", "length", "mlp"))
     x_btd = x_btd + _dense(act_btf, layer["ff_out"], "mlpwo")
     return constrain(x_btd, ("batch", "length", "embed"))

@@ -25,7 +25,8 @@ from flax import nnx
 
 from dynin_jax.model.config import ModelConfig
 from dynin_jax.model.kv_cache import KVCache
-from dynin_jax.model.layers import LAYER_PARAMS, layer_forward, layer_forward_kv, rms_norm, rope_cos_sin
+from dynin_jax.model.layers import (FUSED_LAYER_PARAMS, LAYER_PARAMS, layer_forward, layer_forward_kv, rms_norm,
+                                   rope_cos_sin)
 from dynin_jax.model.partitioning import constrain
 from dynin_jax.model.remat import REMAT_POLICIES
 
@@ -235,7 +236,7 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
 
 
 def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache | None,
-                attention_impl: str | None = None):
+                attention_impl: str | None = None, layers: dict[str, jax.Array] | None = None):
     model = nnx.merge(graphdef, params)
     cfg = model.cfg
     tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
@@ -251,25 +252,28 @@ def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache
     impl = attention_impl or cfg.attention_impl
     if impl not in ("xla", "cudnn"):
         raise ValueError(f"attention_impl={impl!r} must be 'xla' or 'cudnn'")
-    x, k, v = _run_layers_kv(cfg, x, model.blocks.arrays(), cos, sin, attn_mask, context, impl)
+    blocks = model.blocks.arrays() if layers is None else layers
+    x, k, v = _run_layers_kv(cfg, x, blocks, cos, sin, attn_mask, context, impl)
     hidden = rms_norm(x, model.ln_f.scale.get_value(), cfg.rms_eps)
     return hidden, KVCache(k, v, attn_mask)
 
 
 def forward_with_kv(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array,
-                    attn_mask: jax.Array | None = None, *, positions: jax.Array | None = None
-                    ) -> tuple[jax.Array, KVCache]:
+                    attn_mask: jax.Array | None = None, *, positions: jax.Array | None = None,
+                    layers: dict[str, jax.Array] | None = None) -> tuple[jax.Array, KVCache]:
     """Full forward that also returns every layer's K/V.
 
     tokens: int32[B, S]; attn_mask: bool[B, S] or None. Returns (hidden [B, S, D] after ln_f, equal to
     `final_hidden`; KVCache with k, v [L, B, S, N, H] (k after RoPE) and valid = attn_mask).
+    layers: stacked layer arrays to use instead of params' blocks (e.g. `fuse_projections(params)`).
     """
-    return _forward_kv(graphdef, params, tokens, attn_mask, positions, None)
+    return _forward_kv(graphdef, params, tokens, attn_mask, positions, None, layers=layers)
 
 
 def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array, context: KVCache,
                          attn_mask: jax.Array | None = None, *, positions: jax.Array,
-                         attention_impl: str | None = None) -> tuple[jax.Array, KVCache]:
+                         attention_impl: str | None = None, layers: dict[str, jax.Array] | None = None
+                         ) -> tuple[jax.Array, KVCache]:
     """Forward of T positions that attend to cached K/V of C other positions plus their own.
 
     tokens: int32[B, T]; positions: int[B, T] or int[T] (their RoPE positions in the full sequence,
@@ -278,12 +282,44 @@ def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.
     concatenating the cached keys; on GPU it beat cuDNN for 35 queries x 2k keys, jax_stack.md §12).
     Returns (hidden [B, T, D] after ln_f; KVCache of the T positions). With `context` taken from
     `forward_with_kv` of the same full sequence, hidden equals that forward's rows at `positions`.
+    layers: as in `forward_with_kv`.
     """
     tokens = jnp.asarray(tokens)
     positions = jnp.asarray(positions)
     if positions.ndim == 1 and tokens.ndim == 2:
         positions = jnp.broadcast_to(positions, tokens.shape)
-    return _forward_kv(graphdef, params, tokens, attn_mask, positions, context, attention_impl)
+    return _forward_kv(graphdef, params, tokens, attn_mask, positions, context, attention_impl, layers=layers)
+
+
+_FUSED_FROM = {"qkv_proj": ("q_proj", "k_proj", "v_proj"), "gate_up_proj": ("ff_proj", "up_proj")}
+
+
+def fuse_projections(params: Any) -> dict[str, jax.Array]:
+    """The layer weights of `params` in the decoding layout FUSED_LAYER_PARAMS (a new copy).
+
+    Returns {name: stacked array}: qkv_proj [L, D, 3A] = [q | k | v], gate_up_proj [L, D, 2F] =
+    [ff_proj | up_proj], and attn_norm, attn_out, ff_norm, ff_out as they are. Pass it as `layers=` to
+    `forward_with_kv` / `forward_with_context`: the same function of the same weights, in 4 GEMMs per
+    layer instead of 7 (for decoding, where a step multiplies few rows by every weight).
+    """
+    out = {}
+    for name in FUSED_LAYER_PARAMS:
+        parts = _FUSED_FROM.get(name, (name,))
+        arrays = [_get(params, "blocks", p, "scale" if p.endswith("norm") else "kernel") for p in parts]
+        out[name] = arrays[0] if len(arrays) == 1 else jnp.concatenate(arrays, axis=-1)
+    return out
+
+
+def without_layer_arrays(params: Any) -> Any:
+    """`params` with every blocks/* array replaced by a zero-size [L, 0] placeholder (same tree).
+
+    For decoding with `fuse_projections` layers, which hold the same weights: the embedding, ln_f and
+    head stay, and the per-layer weights are not kept twice on the device.
+    """
+    def drop(path, x):
+        names = _path_str(path).split("/")
+        return jnp.zeros(x.shape[:1] + (0,), x.dtype) if names[0] == "blocks" else x
+    return jax.tree_util.tree_map_with_path(drop, params)
 
 
 def _get(params: Any, *path: str) -> jax.Array:
