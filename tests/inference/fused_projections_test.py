@@ -6,30 +6,18 @@ import numpy as np
 import pytest
 
 from dynin_jax import model as model_lib
-from dynin_jax.inference import (DecodeSettings, build_query, fused_decode_params, make_decoder, model_backbone,
-                                 single_layout)
-from dynin_jax.inference.layouts import instruction_span
+from dynin_jax.inference import DecodeSettings, fused_decode_params, make_decoder, model_backbone
 from dynin_jax.model.layers import FUSED_LAYER_PARAMS
-from dynin_jax.tokens import Modality
 
-from inference_fakes import LAYOUT_CFG, NUM_BINS, SPACE
+from inference_fakes import NUM_BINS, PO_GOAL, SPACE, po_goal_query
 
 CFG = model_lib.ModelConfig.tiny(SPACE.total, init_std=0.15)
-PO_GOAL = single_layout("po", LAYOUT_CFG, po_goal=True)
 
 
 @pytest.fixture(scope="module")
 def model():
     graphdef, params = model_lib.init(CFG, jax.random.key(0))
     return graphdef, params, fused_decode_params(params)
-
-
-def query(b, seed=0):
-    rng = np.random.default_rng(seed)
-    parts = {"image": rng.integers(*SPACE.range(Modality.VISION), (b, 16)),
-             "goal_image": rng.integers(*SPACE.range(Modality.VISION), (b, 16)),
-             "instruction": instruction_span([[72, 73, 74, 75]] * b, LAYOUT_CFG.instruction_len, SPACE)}
-    return build_query(PO_GOAL, parts, SPACE, b)
 
 
 def test_fused_layout_is_the_stacked_weights_side_by_side(model):
@@ -52,7 +40,7 @@ def test_fused_layout_is_the_stacked_weights_side_by_side(model):
 
 def test_fused_forward_and_cached_forward_match(model):
     graphdef, params, fused = model
-    tokens = query(2)
+    tokens = po_goal_query(2)
     valid = np.ones(tokens.shape, bool)
     valid[1, 5:7] = False
     h0, kv0 = model_lib.forward_with_kv(graphdef, params, tokens, valid)
@@ -71,7 +59,7 @@ def test_fused_forward_and_cached_forward_match(model):
 @pytest.mark.parametrize("preset,cache", [("bl7", "prefix"), ("base", "none")])
 def test_fused_decoder_commits_the_same_tokens(model, preset, cache):
     graphdef, params, fused = model
-    tokens = query(3, seed=5)
+    tokens = po_goal_query(3, seed=5)
     settings = DecodeSettings.preset(preset, cache=cache)
     plain = make_decoder(model_backbone(graphdef), PO_GOAL, SPACE, settings, num_bins=NUM_BINS)
     fast = make_decoder(model_backbone(graphdef, fused_projections=True), PO_GOAL, SPACE, settings,

@@ -5,13 +5,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dynin_jax.inference import Backbone
+from dynin_jax.inference import Backbone, build_query, single_layout
+from dynin_jax.inference.layouts import instruction_span
 from dynin_jax.objectives import LayoutConfig
-from dynin_jax.tokens import TokenSpace
+from dynin_jax.tokens import Modality, TokenSpace
 
 SPACE = TokenSpace.tiny()
 NUM_BINS = 32
 LAYOUT_CFG = LayoutConfig(image_tokens=16, instruction_len=12, action_len=35)
+PO_GOAL = single_layout("po", LAYOUT_CFG, po_goal=True)   # targets in the middle: context on both sides
+
+
+def po_goal_query(b: int, seed: int = 0) -> np.ndarray:
+    """int32[b, L] PO-with-goal queries: random image and goal tokens, a 4-token instruction, masked actions."""
+    rng = np.random.default_rng(seed)
+    parts = {"image": rng.integers(*SPACE.range(Modality.VISION), (b, LAYOUT_CFG.image_tokens)),
+             "goal_image": rng.integers(*SPACE.range(Modality.VISION), (b, LAYOUT_CFG.image_tokens)),
+             "instruction": instruction_span([[72, 73, 74, 75]] * b, LAYOUT_CFG.instruction_len, SPACE)}
+    return build_query(PO_GOAL, parts, SPACE, b)
 
 
 def slicing_head(params, hidden, start, stop):

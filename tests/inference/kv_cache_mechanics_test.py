@@ -8,14 +8,11 @@ import numpy as np
 import pytest
 
 from dynin_jax import model as model_lib
-from dynin_jax.inference import DecodeSettings, build_query, make_decoder, model_backbone, single_layout
-from dynin_jax.inference.layouts import instruction_span
-from dynin_jax.tokens import Modality
+from dynin_jax.inference import DecodeSettings, make_decoder, model_backbone
 
-from inference_fakes import LAYOUT_CFG, NUM_BINS, SPACE
+from inference_fakes import NUM_BINS, PO_GOAL, SPACE, po_goal_query
 
 CFG = model_lib.ModelConfig.tiny(SPACE.total, init_std=0.15)
-PO_GOAL = single_layout("po", LAYOUT_CFG, po_goal=True)   # targets in the middle: context on both sides
 
 
 @pytest.fixture(scope="module")
@@ -23,19 +20,11 @@ def model():
     return model_lib.init(CFG, jax.random.key(0))
 
 
-def query(b, seed=0):
-    rng = np.random.default_rng(seed)
-    parts = {"image": rng.integers(*SPACE.range(Modality.VISION), (b, 16)),
-             "goal_image": rng.integers(*SPACE.range(Modality.VISION), (b, 16)),
-             "instruction": instruction_span([[72, 73, 74, 75]] * b, LAYOUT_CFG.instruction_len, SPACE)}
-    return build_query(PO_GOAL, parts, SPACE, b)
-
-
 @pytest.mark.parametrize("window", [0, 3])
 @pytest.mark.parametrize("partly_decoded", [False, True])
 def test_cached_target_logits_equal_full_forward(model, window, partly_decoded):
     graphdef, params = model
-    tokens = query(2)
+    tokens = po_goal_query(2)
     if partly_decoded:  # some targets already committed: the cache must come from this same sequence
         a = PO_GOAL.span("action")
         tokens[:, a.start:a.start + 10] = SPACE.action_start + np.arange(10)
@@ -77,7 +66,7 @@ def test_two_part_attention_equals_concatenated_keys():
 def test_bl1_with_block_refresh_equals_no_cache(model):
     """BL1 + refresh at every block: every step rebuilds the cache, so decoding is exactly no-cache."""
     graphdef, params = model
-    tokens = query(2, seed=3)
+    tokens = po_goal_query(2, seed=3)
     bb = model_backbone(graphdef)
     exact = make_decoder(bb, PO_GOAL, SPACE, DecodeSettings.preset("bl1", cache="none"), num_bins=NUM_BINS)
     fresh = make_decoder(bb, PO_GOAL, SPACE, DecodeSettings.preset("bl1", cache="prefix", refresh_blocks=True),
