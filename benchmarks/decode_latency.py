@@ -113,7 +113,8 @@ def latency_run(args) -> None:
     layout = single_layout("po", lc, po_goal=True)
     emit(kind="setup", backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
          preset=args.preset, dtype=args.dtype, attention=impl, scan_layers=not args.unroll_layers,
-         fused_projections=args.fused_projections, xla_flags=os.environ.get("XLA_FLAGS", ""), context_attention=args.context_attention,
+         fused_projections=args.fused_projections, xla_flags=os.environ.get("XLA_FLAGS", ""),
+         context_attention=args.context_attention,
          seq_len=layout.length, context=layout.length - args.chunk, chunk=args.chunk, batch=args.batch,
          params=cfg.num_params(), jax=jax.__version__)
 
