@@ -99,8 +99,9 @@ def timed(fn, args, repeats: int) -> float:
     return float(np.median(ts)) * 1e3
 
 
-def hlo_copies(fn, args) -> int:
-    text = fn.lower(*args).compile().as_text()
+def hlo_copies(compiled) -> int:
+    """`copy` instructions in a compiled program's optimized HLO."""
+    text = compiled.as_text()
     return len(re.findall(r"= [^ ]+ copy\(", text)) + len(re.findall(r"copy-start\(", text))
 
 
@@ -145,11 +146,12 @@ def main(argv=None) -> None:
             chain = chain_fused_scan
         else:
             raise SystemExit(f"unknown variant {variant!r} (list, stacked_static, stacked_scan, fused_scan)")
-        for name, fn, per in ((variant, jax.jit(chain), 1),
-                              (variant + "_in_loop", jax.jit(in_loop(chain, args.loop_steps)), args.loop_steps)):
-            ms = timed(fn, (ws, h), args.repeats) / per
+        for name, fn, per in ((variant, chain, 1),
+                              (variant + "_in_loop", in_loop(chain, args.loop_steps), args.loop_steps)):
+            compiled = jax.jit(fn).lower(ws, h).compile()
+            ms = timed(compiled, (ws, h), args.repeats) / per
             print(json.dumps({"kind": "gemm_chain", "variant": name, "ms_per_step": ms,
-                              "achieved_gbs": wbytes / (ms / 1e3) / 1e9, "hlo_copies": hlo_copies(fn, (ws, h))}),
+                              "achieved_gbs": wbytes / (ms / 1e3) / 1e9, "hlo_copies": hlo_copies(compiled)}),
                   flush=True)
         del ws
 
