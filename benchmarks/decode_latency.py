@@ -152,8 +152,9 @@ def latency_run(args) -> None:
     sections = set(args.sections.split(","))
     for name in args.schedules.split(",") if "decode" in sections else ():
         for cache in caches:
-            t = timed(program(presets[name], cache), args.repeats)
-            profile(args, f"{name}_{cache}", program(presets[name], cache))
+            fn = program(presets[name], cache)
+            t = timed(fn, args.repeats)
+            profile(args, f"{name}_{cache}", fn)
             evals = float(np.mean(np.asarray(t["out"].evals)))
             emit(kind="decode", schedule=name, cache=cache, evals_per_chunk=evals, query_ms=t["median_ms"],
                  p90_ms=t["p90_ms"], effective_tps=args.chunk / (t["median_ms"] / 1e3),
@@ -176,10 +177,10 @@ def latency_run(args) -> None:
         if len(set(ks)) < 2:
             raise SystemExit(f"--fixed-k {args.fixed_k!r}: the fit needs at least two distinct values")
         for k in ks:
-            t = timed(program(SpanSchedule("base", tokens_per_step=k), cache), args.repeats)
+            fn = program(SpanSchedule("base", tokens_per_step=k), cache)
+            t = timed(fn, args.repeats)
             e = float(np.asarray(t["out"].evals)[0])
-            profile(args, f"fixed_{cache}_e{int(e)}", program(SpanSchedule("base", tokens_per_step=k), cache),
-                    evals=e)
+            profile(args, f"fixed_{cache}_e{int(e)}", fn, evals=e)
             pts.append((e, t["median_ms"]))
             emit(kind="fixed_evals", cache=cache, tokens_per_step=k, evals=e, query_ms=t["median_ms"],
                  p90_ms=t["p90_ms"])
