@@ -44,7 +44,7 @@ def dot_product_attention(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Arra
 
 
 def attention_with_context(q_btnh: jax.Array, k_btnh: jax.Array, v_btnh: jax.Array, valid_bt: jax.Array | None,
-                           k_ctx_bcnh: jax.Array, v_ctx_bcnh: jax.Array, valid_ctx_bc: jax.Array | None,
+                           k_ctx_bnch: jax.Array, v_ctx_bnch: jax.Array, valid_ctx_bc: jax.Array | None,
                            impl: str = "xla") -> jax.Array:
     """T queries attend to C cached context keys plus their own T keys (non-causal, scale 1/sqrt(H)).
 
@@ -54,7 +54,8 @@ def attention_with_context(q_btnh: jax.Array, k_btnh: jax.Array, v_btnh: jax.Arr
     Args:
       q_btnh, k_btnh, v_btnh: [B, T, N, H] of the recomputed positions (RoPE applied to q, k).
       valid_bt: bool[B, T] or None (all real); invalid query rows come out 0.
-      k_ctx_bcnh, v_ctx_bcnh: [B, C, N, H] cached keys/values; valid_ctx_bc: bool[B, C] or None.
+      k_ctx_bnch, v_ctx_bnch: [B, N, C, H] cached keys/values (the KVCache layout: heads before
+        positions, so the GEMMs over the cache need no transpose of it); valid_ctx_bc: bool[B, C] or None.
       impl: "xla" (a two-part softmax that never concatenates the C cached keys) or "cudnn" (keys
         concatenated; with masks, a full-size [B, 1, T, C+T] boolean mask).
 
@@ -63,19 +64,20 @@ def attention_with_context(q_btnh: jax.Array, k_btnh: jax.Array, v_btnh: jax.Arr
     """
     if impl not in ("xla", "cudnn"):
         raise ValueError(f"attention impl={impl!r} must be 'xla' or 'cudnn'")
-    if k_ctx_bcnh.shape[0] != q_btnh.shape[0] or k_ctx_bcnh.shape[2:] != k_btnh.shape[2:]:
-        raise ValueError(f"context keys {k_ctx_bcnh.shape} do not match queries {q_btnh.shape} "
-                         "(need [B, C, N, H] with the same B, N, H)")
-    b, t = q_btnh.shape[:2]
-    c = k_ctx_bcnh.shape[1]
+    b, t, n, h = q_btnh.shape
+    if (k_ctx_bnch.ndim != 4 or (k_ctx_bnch.shape[0], k_ctx_bnch.shape[1], k_ctx_bnch.shape[3]) != (b, n, h)
+            or v_ctx_bnch.shape != k_ctx_bnch.shape):
+        raise ValueError(f"context keys {k_ctx_bnch.shape} / values {v_ctx_bnch.shape} do not match queries "
+                         f"{q_btnh.shape} (need [B={b}, N={n}, C, H={h}])")
+    c = k_ctx_bnch.shape[2]
     scale = 1.0 / float(np.sqrt(q_btnh.shape[-1]))
     q_valid = None if valid_bt is None else valid_bt.astype(bool)
     c_valid = None if valid_ctx_bc is None else valid_ctx_bc.astype(bool)
     if impl == "xla":
-        out = _two_part_attention(q_btnh, k_ctx_bcnh, v_ctx_bcnh, c_valid, k_btnh, v_btnh, q_valid, scale)
+        out = _two_part_attention(q_btnh, k_ctx_bnch, v_ctx_bnch, c_valid, k_btnh, v_btnh, q_valid, scale)
     else:
-        keys = jnp.concatenate([k_ctx_bcnh.astype(k_btnh.dtype), k_btnh], axis=1)
-        values = jnp.concatenate([v_ctx_bcnh.astype(v_btnh.dtype), v_btnh], axis=1)
+        keys = jnp.concatenate([jnp.swapaxes(k_ctx_bnch, 1, 2).astype(k_btnh.dtype), k_btnh], axis=1)
+        values = jnp.concatenate([jnp.swapaxes(v_ctx_bnch, 1, 2).astype(v_btnh.dtype), v_btnh], axis=1)
         if q_valid is None and c_valid is None:
             return jax.nn.dot_product_attention(q_btnh, keys, values, scale=scale, implementation="cudnn")
         key_valid = jnp.concatenate([jnp.ones((b, c), bool) if c_valid is None else c_valid,
@@ -90,18 +92,19 @@ def attention_with_context(q_btnh: jax.Array, k_btnh: jax.Array, v_btnh: jax.Arr
 
 def _two_part_attention(q, k_a, v_a, valid_a, k_b, v_b, valid_b, scale):
     """softmax over the union of two key sets without concatenating them (the cached part is large
-    and read once): shared max, summed numerators and denominators; fp32 logits and softmax."""
-    def logits(k, valid):
-        x = jnp.einsum("btnh,bsnh->bnts", q, k.astype(q.dtype), preferred_element_type=jnp.float32) * scale
+    and read once): shared max, summed numerators and denominators; fp32 logits and softmax.
+    k_a, v_a: [B, N, C, H] (cache layout); k_b, v_b: [B, T, N, H]."""
+    def logits(spec, k, valid):
+        x = jnp.einsum(spec, q, k.astype(q.dtype), preferred_element_type=jnp.float32) * scale
         return x if valid is None else jnp.where(valid[:, None, None, :], x, -jnp.inf)
 
-    la, lb = logits(k_a, valid_a), logits(k_b, valid_b)
+    la, lb = logits("btnh,bnsh->bnts", k_a, valid_a), logits("btnh,bsnh->bnts", k_b, valid_b)
     m = jnp.maximum(jnp.max(la, axis=-1, keepdims=True), jnp.max(lb, axis=-1, keepdims=True))
     m = jnp.where(jnp.isfinite(m), m, 0.0)  # a row with no valid key: output 0, not NaN
     pa, pb = jnp.exp(la - m), jnp.exp(lb - m)
     den = jnp.sum(pa, axis=-1, keepdims=True) + jnp.sum(pb, axis=-1, keepdims=True)
     den = jnp.where(den > 0, den, 1.0)
     dt = v_b.dtype
-    out = (jnp.einsum("bnts,bsnh->btnh", (pa / den).astype(dt), v_a.astype(dt), preferred_element_type=jnp.float32)
+    out = (jnp.einsum("bnts,bnsh->btnh", (pa / den).astype(dt), v_a.astype(dt), preferred_element_type=jnp.float32)
            + jnp.einsum("bnts,bsnh->btnh", (pb / den).astype(dt), v_b, preferred_element_type=jnp.float32))
     return out.astype(q.dtype)

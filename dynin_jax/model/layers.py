@@ -113,7 +113,7 @@ def layer_forward_kv(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax
     """One block that also returns its own K/V (k after RoPE): (x_out [B, T, D], k, v [B, T, N, H]).
 
     context_kv: None (attend to the T positions themselves, i.e. `layer_forward`), or
-      (k_ctx [B, C, N, H], v_ctx [B, C, N, H], valid_ctx bool[B, C] | None): cached keys/values of C
+      (k_ctx [B, N, C, H], v_ctx [B, N, C, H], valid_ctx bool[B, C] | None): cached keys/values of C
       other positions; the T queries attend to those C keys plus their own T keys (bidirectional).
     """
     q, k, v = attention_inputs(x_btd, layer, cos_blh, sin_blh, n_heads=n_heads, head_dim=head_dim, eps=eps)

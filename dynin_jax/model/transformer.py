@@ -219,7 +219,7 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
         layer, k_ctx, v_ctx = xs
         ctx = None if k_ctx is None else (k_ctx, v_ctx, None if context is None else context.valid)
         x_, k, v = layer_fn(x_, layer, cos, sin, valid, context_kv=ctx)
-        return x_, (k, v)
+        return x_, (jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2))  # cache layout [B, N, T, H]
 
     ctx_k = None if context is None else context.k
     ctx_v = None if context is None else context.v
@@ -241,11 +241,11 @@ def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache
     cfg = model.cfg
     tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
     if context is not None:
-        want = (cfg.n_layers, tokens.shape[0])
-        tail = (cfg.n_heads, cfg.head_dim)
-        if context.k.shape[:2] != want or context.k.shape[3:] != tail or context.v.shape != context.k.shape:
+        want = (cfg.n_layers, tokens.shape[0], cfg.n_heads)
+        if (context.k.ndim != 5 or context.k.shape[:3] != want or context.k.shape[4] != cfg.head_dim
+                or context.v.shape != context.k.shape):
             raise ValueError(f"KV cache k {context.k.shape} / v {context.v.shape} must be [L={want[0]}, "
-                             f"B={want[1]}, C, N={tail[0]}, H={tail[1]}]")
+                             f"B={want[1]}, N={want[2]}, C, H={cfg.head_dim}]")
     x = jnp.take(model.wte.embedding.get_value(), tokens, axis=0).astype(cfg.compute_dtype)
     x = constrain(x, ("batch", "length", "embed"))
     cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta)
@@ -264,7 +264,7 @@ def forward_with_kv(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array
     """Full forward that also returns every layer's K/V.
 
     tokens: int32[B, S]; attn_mask: bool[B, S] or None. Returns (hidden [B, S, D] after ln_f, equal to
-    `final_hidden`; KVCache with k, v [L, B, S, N, H] (k after RoPE) and valid = attn_mask).
+    `final_hidden`; KVCache with k, v [L, B, N, S, H] (k after RoPE) and valid = attn_mask).
     layers: stacked layer arrays to use instead of params' blocks (e.g. `fuse_projections(params)`).
     """
     return _forward_kv(graphdef, params, tokens, attn_mask, positions, None, layers=layers)
@@ -277,7 +277,7 @@ def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.
     """Forward of T positions that attend to cached K/V of C other positions plus their own.
 
     tokens: int32[B, T]; positions: int[B, T] or int[T] (their RoPE positions in the full sequence,
-    required); context: KVCache [L, B, C, N, H]; attn_mask: bool[B, T] or None.
+    required); context: KVCache [L, B, N, C, H]; attn_mask: bool[B, T] or None.
     attention_impl: overrides ModelConfig.attention_impl for this call ("xla" attends without
     concatenating the cached keys; on GPU it beat cuDNN for 35 queries x 2k keys, jax_stack.md §12).
     Returns (hidden [B, T, D] after ln_f; KVCache of the T positions). With `context` taken from
