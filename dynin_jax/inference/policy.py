@@ -117,7 +117,10 @@ class Policy:
         self.controller = controller = _resolve_controller(controller, decode, train_cfg)
         if controller is not None and decode is None:
             decode = DecodeSettings.preset("controller")
-        self.composer = Composer(backbone or model_backbone(graphdef), space, self.layout_cfg,
+        # cached steps attend with XLA's two-part softmax whatever the full forward's kernel: for a few
+        # query rows over a long cache it beat cuDNN on the GPU (benchmarks/decode_latency.py)
+        self.composer = Composer(backbone or model_backbone(graphdef, context_attention_impl="xla"), space,
+                                 self.layout_cfg,
                                  num_bins=self.num_bins, composition=composition, decode=decode, rerank=rerank,
                                  controller=None if controller is None else controller.schedule,
                                  controller_params=None if controller is None else controller.params)
