@@ -118,7 +118,7 @@ class Policy:
         if controller is not None and decode is None:
             decode = DecodeSettings.preset("controller")
         # cached steps attend with XLA's two-part softmax whatever the full forward's kernel: for a few
-        # query rows over a long cache it beat cuDNN on the GPU (benchmarks/decode_latency.py)
+        # query rows over a long cache it beat cuDNN on an H100 (35 x 2083 keys: 162 vs 208 us, jax_stack.md §12)
         self.composer = Composer(backbone or model_backbone(graphdef, context_attention_impl="xla"), space,
                                  self.layout_cfg,
                                  num_bins=self.num_bins, composition=composition, decode=decode, rerank=rerank,
