@@ -19,7 +19,6 @@ import json
 import os
 import re
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from benchmarks.skinny_layers import timed  # noqa: E402
 from dynin_jax.model.attention import attention_with_context  # noqa: E402
 
 
@@ -83,12 +83,7 @@ def main(argv=None) -> None:
     for name, (fn, a) in runs.items():
         compiled = jax.jit(fn).lower(*a).compile()
         outs[name] = np.asarray(jax.block_until_ready(compiled(*a)), np.float32)
-        ts = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(compiled(*a))
-            ts.append(time.perf_counter() - t0)
-        print(json.dumps({"kind": "cache_layout", "layout": name, "ms": float(np.median(ts)) * 1e3,
+        print(json.dumps({"kind": "cache_layout", "layout": name, "ms": timed(compiled, a, args.repeats),
                           "cache_transposes": cache_transposes(compiled, b * c * n * h)}), flush=True)
     a, b_ = outs.values()
     err = float(np.max(np.abs(a - b_)))
