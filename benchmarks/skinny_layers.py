@@ -10,6 +10,8 @@ the step's floor is the weight bytes over the card's bandwidth. This script time
 - `stacked_scan`:   [L, ...] stacked arrays under `lax.scan` (what training and the decoder use);
 - `fused_scan`:     [L, ...] stacked under `lax.scan`, with q/k/v in one [D, 3D] matrix and gate/up in one
   [D, 2F] matrix (fewer, wider GEMMs: at M=35 a D x D GEMM has few output tiles for the card's SMs);
+- `pallas_scan`:    `stacked_scan` with every GEMM through `dynin_jax.model.skinny_matmul` (narrow column
+  blocks, optional split-K), once per tiling in `--pallas-blocks`;
 - each also inside a `lax.while_loop` of `--loop-steps` iterations that closes over the weights, as the
   decoder's loop does (`*_in_loop`, time per iteration).
 
@@ -25,13 +27,20 @@ Prints one JSON line per variant.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import os
 import re
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from dynin_jax.model.skinny_matmul import SkinnyBlocks, skinny_matmul  # noqa: E402
 
 MATS = ("q", "k", "v", "o", "gate", "up", "down")
 
@@ -40,10 +49,10 @@ def shapes(d: int, f: int) -> dict[str, tuple[int, int]]:
     return {"q": (d, d), "k": (d, d), "v": (d, d), "o": (d, d), "gate": (d, f), "up": (d, f), "down": (f, d)}
 
 
-def layer(h, w):
-    """One block's GEMMs: [B, M, D] -> [B, M, D] (every weight read once)."""
-    a = (h @ w["q"] + h @ w["k"] + h @ w["v"]) @ w["o"]
-    m = (jax.nn.silu(h @ w["gate"]) * (h @ w["up"])) @ w["down"]
+def layer(h, w, mm=jnp.matmul):
+    """One block's GEMMs: [B, M, D] -> [B, M, D] (every weight read once); `mm` does each GEMM."""
+    a = mm(mm(h, w["q"]) + mm(h, w["k"]) + mm(h, w["v"]), w["o"])
+    m = mm(jax.nn.silu(mm(h, w["gate"])) * mm(h, w["up"]), w["down"])
     return h + (a + m) * 0.01
 
 
@@ -83,6 +92,12 @@ def chain_scan(ws, h):
     return jax.lax.scan(lambda c, w: (layer(c, w), None), h, ws)[0]
 
 
+def chain_pallas_scan(blocks: SkinnyBlocks, interpret: bool | None = None):
+    """`chain_scan` with every GEMM through the few-row Pallas kernel tiled by `blocks`."""
+    mm = functools.partial(skinny_matmul, blocks=blocks, interpret=interpret)
+    return lambda ws, h: jax.lax.scan(lambda c, w: (layer(c, w, mm), None), h, ws)[0]
+
+
 def in_loop(chain, steps: int):
     def run(ws, h):
         return jax.lax.fori_loop(0, steps, lambda i, c: chain(ws, c), h)
@@ -116,6 +131,8 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--loop-steps", type=int, default=8)
     p.add_argument("--variants", default="list,stacked_static,stacked_scan,fused_scan")
+    p.add_argument("--pallas-blocks", default="32x256x1x4x3",
+                   help="comma-separated SkinnyBlocks tags for the pallas_scan variant")
     args = p.parse_args(argv)
     dt = jnp.dtype(args.dtype)
     sh = shapes(args.d, args.f)
@@ -130,7 +147,13 @@ def main(argv=None) -> None:
         ks = jax.random.split(key, len(MATS))
         return {m: (jax.random.normal(k, (args.layers,) + sh[m], dt) * 0.02) for m, k in zip(MATS, ks)}
 
+    runs = []
     for variant in args.variants.split(","):
+        if variant == "pallas_scan":
+            runs += [(variant, SkinnyBlocks.parse(t)) for t in args.pallas_blocks.split(",")]
+        else:
+            runs.append((variant, None))
+    for variant, blocks in runs:
         stacked = make_stacked()
         if variant == "list":
             ws = [{m: stacked[m][i] + 0 for m in MATS} for i in range(args.layers)]
@@ -144,13 +167,23 @@ def main(argv=None) -> None:
             ws = jax.block_until_ready(fuse(stacked))
             del stacked
             chain = chain_fused_scan
+        elif variant == "pallas_scan":
+            ws = stacked
+            chain = chain_pallas_scan(blocks)
         else:
-            raise SystemExit(f"unknown variant {variant!r} (list, stacked_static, stacked_scan, fused_scan)")
+            raise SystemExit(f"unknown variant {variant!r} (list, stacked_static, stacked_scan, fused_scan, "
+                             "pallas_scan)")
         for name, fn, per in ((variant, chain, 1),
                               (variant + "_in_loop", in_loop(chain, args.loop_steps), args.loop_steps)):
-            compiled = jax.jit(fn).lower(ws, h).compile()
+            try:
+                compiled = jax.jit(fn).lower(ws, h).compile()
+            except Exception as e:  # a tiling Triton cannot compile: say so, go on with the next
+                print(json.dumps({"kind": "gemm_chain", "variant": name, "blocks": blocks and blocks.tag(),
+                                  "error": f"{type(e).__name__}: {str(e)[:300]}"}), flush=True)
+                continue
             ms = timed(compiled, (ws, h), args.repeats) / per
-            print(json.dumps({"kind": "gemm_chain", "variant": name, "ms_per_step": ms,
+            print(json.dumps({"kind": "gemm_chain", "variant": name, "blocks": blocks and blocks.tag(),
+                              "ms_per_step": ms,
                               "achieved_gbs": wbytes / (ms / 1e3) / 1e9, "hlo_copies": hlo_copies(compiled)}),
                   flush=True)
         del ws

@@ -1,0 +1,113 @@
+"""A Pallas GEMM for few rows: `x [..., K] @ w [K, N]` with M = prod(x.shape[:-1]) small (a decode step).
+
+At M=35 a decode step's GEMMs are bound by reading `w`. A GEMM library tiles the output in blocks of
+~128 columns, so a 4096-wide weight gives ~32 tiles for a GPU's ~132 SMs and most of the card's
+bandwidth goes unused. This kernel gives each program a narrow column block (`block_n`, e.g. 32) and,
+optionally, a slice of K (`split_k`), so there are enough programs to fill the card; each streams its
+[K / split_k, block_n] slab of `w` in `block_k`-row steps against all (padded) rows of `x`.
+
+Lowered through Pallas-Triton on a GPU; elsewhere it runs in Pallas' interpreter (tests, CPU), which
+is exact but slow.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+
+@dataclass(frozen=True)
+class SkinnyBlocks:
+    """Tiling of `skinny_matmul`: output columns per program, K rows per step, K splits, Triton warps/stages."""
+
+    block_n: int = 32
+    block_k: int = 256
+    split_k: int = 1
+    num_warps: int = 4
+    num_stages: int = 3
+
+    @classmethod
+    def parse(cls, text: str) -> "SkinnyBlocks":
+        """'32x256x1x4x3' -> block_n, block_k, split_k, num_warps, num_stages (trailing fields optional)."""
+        try:
+            vals = [int(v) for v in text.lower().split("x")]
+        except ValueError:
+            vals = []
+        if not 1 <= len(vals) <= 5 or min(vals) < 1:
+            raise ValueError(f"skinny blocks {text!r}: expected 'block_n x block_k [x split_k x warps x stages]' "
+                             "of positive integers, e.g. '32x256x1x4x3'")
+        return cls(*vals)
+
+    def tag(self) -> str:
+        return f"{self.block_n}x{self.block_k}x{self.split_k}x{self.num_warps}x{self.num_stages}"
+
+
+def _padded_rows(m: int) -> int:
+    """Triton's dot needs >= 16 rows and power-of-two block sides."""
+    return max(16, 1 << (m - 1).bit_length())
+
+
+def _kernel(x_ref, w_ref, o_ref, *, block_k: int, steps: int):
+    def body(i, acc):
+        ks = pl.ds(pl.multiple_of(i * block_k, block_k), block_k)
+        return acc + jnp.dot(x_ref[:, ks], w_ref[ks, :], preferred_element_type=jnp.float32)
+
+    acc = jax.lax.fori_loop(0, steps, body, jnp.zeros(o_ref.shape, jnp.float32))
+    o_ref[...] = acc.astype(o_ref.dtype)
+
+
+def _compiler_params(blocks: SkinnyBlocks):
+    try:
+        from jax.experimental.pallas import triton as plgpu
+    except ImportError:  # pragma: no cover - every supported jax has it
+        return None
+    cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams", None)
+    return None if cls is None else cls(num_warps=blocks.num_warps, num_stages=blocks.num_stages)
+
+
+@functools.partial(jax.jit, static_argnames=("blocks", "interpret"))
+def skinny_matmul(x: jax.Array, w: jax.Array, blocks: SkinnyBlocks = SkinnyBlocks(),
+                  interpret: bool | None = None) -> jax.Array:
+    """x [..., K] @ w [K, N] -> [..., N] in x's dtype (f32 accumulation).
+
+    Needs K % (split_k * block_k) == 0 and N % block_n == 0, block sizes powers of two.
+    `interpret=None` interprets everywhere except on a GPU.
+    """
+    *lead, k = x.shape
+    if w.ndim != 2 or w.shape[0] != k:
+        raise ValueError(f"skinny_matmul: w must be [K={k}, N], got {tuple(w.shape)}")
+    n = w.shape[1]
+    b = blocks
+    for name, v in (("block_n", b.block_n), ("block_k", b.block_k)):
+        if v & (v - 1):
+            raise ValueError(f"skinny_matmul: {name}={v} must be a power of two")
+    if n % b.block_n or k % (b.split_k * b.block_k):
+        raise ValueError(f"skinny_matmul: [K={k}, N={n}] does not tile by block_n={b.block_n}, "
+                         f"split_k={b.split_k} x block_k={b.block_k}")
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    m = 1
+    for d in lead:
+        m *= d
+    mp = _padded_rows(m)
+    x2 = jnp.pad(x.reshape(m, k), ((0, mp - m), (0, 0))).astype(w.dtype)
+    ks = k // b.split_k
+    out_dtype = x.dtype if b.split_k == 1 else jnp.float32
+    params = None if interpret else _compiler_params(b)
+    extra = {} if params is None else {"compiler_params": params}
+    part = pl.pallas_call(
+        functools.partial(_kernel, block_k=b.block_k, steps=ks // b.block_k),
+        out_shape=jax.ShapeDtypeStruct((b.split_k * mp, n), out_dtype),
+        grid=(n // b.block_n, b.split_k),
+        in_specs=[pl.BlockSpec((mp, ks), lambda j, s: (0, s)),
+                  pl.BlockSpec((ks, b.block_n), lambda j, s: (s, j))],
+        out_specs=pl.BlockSpec((mp, b.block_n), lambda j, s: (s, j)),
+        interpret=interpret, **extra,
+    )(x2, w)
+    if b.split_k > 1:
+        part = part.reshape(b.split_k, mp, n).sum(0)
+    return part[:m].astype(x.dtype).reshape(*lead, n)
