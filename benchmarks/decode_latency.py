@@ -35,6 +35,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from benchmarks.profile_summary import summarize, trace_calls  # noqa: E402
 from dynin_jax import model as model_lib  # noqa: E402
+from dynin_jax.inference.decode import DECODE_COMPILER_OPTIONS  # noqa: E402
 from dynin_jax.inference import (DecodeSettings, SpanSchedule, build_query, fused_decode_params,  # noqa: E402
                                  make_decoder, model_backbone, single_layout)
 from dynin_jax.inference.layouts import instruction_span  # noqa: E402
@@ -113,7 +114,8 @@ def latency_run(args) -> None:
     layout = single_layout("po", lc, po_goal=True)
     emit(kind="setup", backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
          preset=args.preset, dtype=args.dtype, attention=impl, scan_layers=not args.unroll_layers,
-         fused_projections=args.fused_projections, xla_flags=os.environ.get("XLA_FLAGS", ""),
+         projections=args.projections, pad_rows=args.pad_rows, triton_gemm=args.triton_gemm,
+         xla_flags=os.environ.get("XLA_FLAGS", ""),
          context_attention=args.context_attention,
          seq_len=layout.length, context=layout.length - args.chunk, chunk=args.chunk, batch=args.batch,
          params=cfg.num_params(), jax=jax.__version__)
@@ -130,9 +132,11 @@ def latency_run(args) -> None:
              "goal_image": rng.integers(*vis, (args.batch, lc.image_tokens)),
              "instruction": instruction_span([list(range(65, 85))] * args.batch, lc.instruction_len, space)}
     tokens = jnp.asarray(build_query(layout, parts, space, args.batch))
+    fused = args.projections == "fused"
     backbone = model_backbone(graphdef, context_attention_impl=args.context_attention,
-                              fused_projections=args.fused_projections)
-    if args.fused_projections:  # one copy of the layer weights on the device, in the 4-GEMM layout
+                              fused_projections=fused, pad_rows=args.pad_rows)
+    options = {"xla_gpu_enable_triton_gemm": True} if args.triton_gemm else DECODE_COMPILER_OPTIONS
+    if fused:  # one copy of the layer weights on the device, in the 4-GEMM layout
         params = jax.block_until_ready(jax.jit(fused_decode_params)(params))
     key = jax.random.key(0)
     caches = {"both": ("none", "prefix"), "none": ("none",), "prefix": ("prefix",)}[args.cache]
@@ -142,7 +146,7 @@ def latency_run(args) -> None:
     def program(action: SpanSchedule, cache: str):
         if (action, cache) not in programs:  # one compile per distinct program (8b compiles are slow)
             programs[action, cache] = make_decoder(backbone, layout, space, DecodeSettings(action=action, cache=cache),
-                                                   num_bins=args.num_bins)
+                                                   num_bins=args.num_bins, compiler_options=options)
         dec = programs[action, cache]
         return lambda: dec(params, tokens, key)
 
@@ -226,7 +230,7 @@ def agreement_run(args) -> None:
     from dynin_jax.inference.policy import Policy
     policy = Policy.load(args.agreement, composition="action_only")
     layout, tokens, targets = heldout_po(policy, args.examples, args.seed)
-    bb = model_backbone(policy.graphdef)
+    bb = policy.composer.backbone
     emit(kind="agreement_setup", checkpoint=args.agreement, examples=int(tokens.shape[0]), tau=args.tau,
          num_bins=policy.num_bins, seq_len=layout.length)
     presets = {"base": SpanSchedule("base", tokens_per_step=1), "bl7": SpanSchedule("threshold", tau=args.tau, block_len=7),
@@ -266,8 +270,16 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"],
                    help="full-forward attention (default: cudnn on GPU in bf16, else xla)")
-    p.add_argument("--fused-projections", action="store_true",
-                   help="decode with q/k/v and gate/up fused (model.fuse_projections: 4 GEMMs per layer, not 7)")
+    p.add_argument("--projections", default="fused", choices=["fused", "stacked"],
+                   help="fused: q/k/v and gate/up as one GEMM each (model.fuse_projections: 4 GEMMs per layer, "
+                        "what Policy decodes with); stacked: the training layout (7)")
+    p.add_argument("--fused-projections", action="store_const", const="fused", dest="projections",
+                   help="same as --projections fused")
+    p.add_argument("--pad-rows", type=int, default=8,
+                   help="round every forward's token count up to this multiple (1: no padding)")
+    p.add_argument("--triton-gemm", action="store_true",
+                   help="compile the decode programs with XLA's Triton GEMMs (default: cuBLAS, "
+                        "inference.decode.DECODE_COMPILER_OPTIONS)")
     p.add_argument("--fixed-k", default=None, metavar="K,K,...",
                    help="tokens per step of the fixed-evaluation programs (default: chunk, chunk/2, 7, 1)")
     p.add_argument("--profile", default=None, metavar="DIR",

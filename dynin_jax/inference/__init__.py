@@ -18,6 +18,7 @@ from dynin_jax.inference.decode import (
     SpanOutput,
     SpanSchedule,
     fused_decode_params,
+    is_fused_params,
     make_decoder,
     max_steps,
     model_backbone,
@@ -36,7 +37,7 @@ from dynin_jax.inference.rerank import RerankResult, RerankSettings
 __all__ = [
     "COMPOSITIONS", "DEFAULT_COMPOSITION", "ComposeOutput", "Composer", "QueryInputs", "composition_spec",
     "ACTION_PRESETS", "Backbone", "DecodeResult", "DecodeSettings", "Decoder", "SpanOutput", "SpanSchedule",
-    "fused_decode_params", "make_decoder", "max_steps", "model_backbone", "span_vocab",
+    "fused_decode_params", "is_fused_params", "make_decoder", "max_steps", "model_backbone", "span_vocab",
     "DecodeLayout", "build_query", "joint_layout", "single_layout",
     "VISION_TOKENIZERS", "ExecutionSettings", "Policy", "RecedingHorizon", "register_vision_tokenizer",
     "RerankResult", "RerankSettings",

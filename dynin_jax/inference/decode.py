@@ -167,25 +167,81 @@ class Backbone:
     forward_context: Callable[..., jax.Array] | None = None
 
 
+# Decode programs compile with cuBLAS for every GEMM. A step multiplies a few rows (35 per sequence) by
+# every weight; XLA's Triton GEMMs reached ~0.9 TB/s on that chain against ~2.4 TB/s for cuBLAS on an
+# H100 (benchmarks/skinny_layers.py; 8b cached step 17.6 -> 7.6 ms, RESULTS.md, tenth session).
+DECODE_COMPILER_OPTIONS = {"xla_gpu_enable_triton_gemm": False}
+
+
+def _row_padding(length: int, multiple: int) -> int:
+    return (-length) % multiple if multiple > 1 else 0
+
+
 def model_backbone(graphdef, *, context_attention_impl: str | None = None,
-                   fused_projections: bool = False) -> Backbone:
+                   fused_projections: bool = False, pad_rows: int = 8) -> Backbone:
     """The transformer of `dynin_jax.model` as a Backbone. context_attention_impl: attention kernel of
     the cached steps (None = the ModelConfig's). fused_projections: the decoder's params argument is
-    `fused_decode_params(params)` (layer weights in 4 GEMMs per layer instead of 7; same function)."""
+    `fused_decode_params(params)` (layer weights in 4 GEMMs per layer instead of 7; same function).
+    pad_rows: every forward runs on a token count rounded up to this multiple, the extra rows masked
+    out (pads are neither keys nor kept queries; results are those of the unpadded call). XLA pads
+    bf16 GEMM operands to multiples of 8 for cuBLAS, once per GEMM and step otherwise (35 -> 40)."""
     if fused_projections:
-        return Backbone(
-            forward=lambda p, t: model_lib.forward_with_kv(graphdef, p["state"], t, layers=p["layers"])[0],
-            head=lambda p, h, lo, hi: model_lib.project_logits(p["state"], h, lo, hi),
-            forward_kv=lambda p, t: model_lib.forward_with_kv(graphdef, p["state"], t, layers=p["layers"]),
-            forward_context=lambda p, t, pos, c: model_lib.forward_with_context(
-                graphdef, p["state"], t, c, positions=pos, attention_impl=context_attention_impl,
-                layers=p["layers"])[0])
+        def kw(p):
+            return {"layers": p["layers"]}
+
+        def state(p):
+            return p["state"]
+    else:
+        def kw(p):
+            return {}
+
+        def state(p):
+            return p
+
+    def padded(tokens):
+        """tokens [B, T] -> (tokens [B, T + pad], valid bool[B, T + pad] or None, pad)."""
+        pad = _row_padding(tokens.shape[1], pad_rows)
+        if not pad:
+            return tokens, None, 0
+        valid = jnp.broadcast_to(jnp.arange(tokens.shape[1] + pad) < tokens.shape[1],
+                                 (tokens.shape[0], tokens.shape[1] + pad))
+        return jnp.pad(tokens, ((0, 0), (0, pad))), valid, pad
+
+    def forward(p, t):
+        n = t.shape[1]
+        tp, valid, _ = padded(t)
+        if fused_projections:  # the fused layout has no K/V-free forward; unused K/V are dropped by XLA
+            return model_lib.forward_with_kv(graphdef, state(p), tp, valid, **kw(p))[0][:, :n]
+        return model_lib.final_hidden(graphdef, p, tp, valid)[:, :n]
+
+    def forward_kv(p, t):
+        n = t.shape[1]
+        tp, valid, pad = padded(t)
+        hidden, kv = model_lib.forward_with_kv(graphdef, state(p), tp, valid, **kw(p))
+        if not pad:
+            return hidden, kv
+        return hidden[:, :n], model_lib.KVCache(kv.k[:, :, :, :n], kv.v[:, :, :, :n], None)
+
+    def forward_context(p, t, pos, c):
+        n = t.shape[1]
+        tp, valid, pad = padded(t)
+        if pad:
+            pos = jnp.asarray(pos)
+            pos = jnp.concatenate([pos, jnp.broadcast_to(pos[..., -1:], pos.shape[:-1] + (pad,))], axis=-1)
+        hidden = model_lib.forward_with_context(graphdef, state(p), tp, c, valid, positions=pos,
+                                                attention_impl=context_attention_impl, **kw(p))[0]
+        return hidden[:, :n]
+
     return Backbone(
-        forward=lambda p, t: model_lib.final_hidden(graphdef, p, t),
-        head=model_lib.project_logits,
-        forward_kv=lambda p, t: model_lib.forward_with_kv(graphdef, p, t),
-        forward_context=lambda p, t, pos, c: model_lib.forward_with_context(
-            graphdef, p, t, c, positions=pos, attention_impl=context_attention_impl)[0])
+        forward=forward,
+        head=lambda p, h, lo, hi: model_lib.project_logits(state(p), h, lo, hi),
+        forward_kv=forward_kv,
+        forward_context=forward_context)
+
+
+def is_fused_params(params) -> bool:
+    """Whether `params` is a `fused_decode_params` result (the params of a fused-projection backbone)."""
+    return isinstance(params, dict) and set(params) == {"state", "layers"}
 
 
 def fused_decode_params(params) -> dict:
@@ -312,13 +368,15 @@ def _action_block_of(plans, masked_all):
 
 
 def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, settings: DecodeSettings, *,
-                 num_bins: int, controller: ActionController | None = None) -> "Decoder":
+                 num_bins: int, controller: ActionController | None = None,
+                 compiler_options: dict | None = DECODE_COMPILER_OPTIONS) -> "Decoder":
     """The jitted decode program of one layout: (params, tokens int32[B, L], key[, controller_params])
     -> DecodeResult.
 
     tokens hold the visible context and [MASK] (or already fixed ids) in the target spans; positions
     of a target span that are not [MASK] are kept as they are. controller: the commitment rule of
     action spans under schedule 'controller' (its parameters are an argument of every call).
+    compiler_options: XLA options of the compiled program (default: cuBLAS GEMMs, see above).
     """
     plans = _plans(layout, space, settings, num_bins)
     uses_controller = any(p.schedule.kind == "controller" for p in plans)
@@ -440,7 +498,7 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
                                             probs_out[i] if p.keep_probs else None)
         return DecodeResult(tokens, spans, evals, step, trace if tracing else None)
 
-    return Decoder(jax.jit(decode), layout, settings, cap, uses_controller)
+    return Decoder(jax.jit(decode, compiler_options=compiler_options), layout, settings, cap, uses_controller)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -31,7 +31,8 @@ import numpy as np
 
 from dynin_jax import model as model_lib
 from dynin_jax.inference.compose import DEFAULT_COMPOSITION, Composer, QueryInputs
-from dynin_jax.inference.decode import Backbone, DecodeSettings, model_backbone
+from dynin_jax.inference.decode import (Backbone, DecodeSettings, fused_decode_params, is_fused_params,
+                                         model_backbone)
 from dynin_jax.inference.layouts import instruction_span, metadata_span
 from dynin_jax.inference.metrics import chunk_metrics
 from dynin_jax.inference.rerank import RerankSettings
@@ -100,7 +101,18 @@ class Policy:
                  composition: str = DEFAULT_COMPOSITION, decode: DecodeSettings | None = None,
                  rerank: RerankSettings | None = None, execution: ExecutionSettings | None = None,
                  seed: int = 0, backbone: Backbone | None = None,
-                 vision_tokenizer: VisionTokenizer | None = None, text_tokenizer=None, controller=None):
+                 vision_tokenizer: VisionTokenizer | None = None, text_tokenizer=None, controller=None,
+                 fused_projections: bool = True):
+        if backbone is None:
+            # decode with q/k/v and gate/up as one GEMM each: at a few rows per step fewer, wider GEMMs
+            # read the weights faster (8b step 9.4 -> 7.6 ms on an H100, benchmarks/RESULTS.md); one copy
+            # of the weights is kept, in that layout. Already-fused params (another Policy's) pass through.
+            if fused_projections and not is_fused_params(params):
+                params = jax.jit(fused_decode_params)(params)
+            # cached steps attend with XLA's two-part softmax whatever the full forward's kernel: for a few
+            # query rows over a long cache it beat cuDNN on an H100 (35 x 2083 keys: 162 vs 208 us, jax_stack.md §12)
+            backbone = model_backbone(graphdef, context_attention_impl="xla",
+                                      fused_projections=is_fused_params(params))
         self.params, self.graphdef, self.space, self.cfg = params, graphdef, space, train_cfg
         self.layout_cfg = train_cfg.layout
         self.num_bins = int(train_cfg.tokens.num_bins)
@@ -117,9 +129,7 @@ class Policy:
         self.controller = controller = _resolve_controller(controller, decode, train_cfg)
         if controller is not None and decode is None:
             decode = DecodeSettings.preset("controller")
-        # cached steps attend with XLA's two-part softmax whatever the full forward's kernel: for a few
-        # query rows over a long cache it beat cuDNN on an H100 (35 x 2083 keys: 162 vs 208 us, jax_stack.md §12)
-        self.composer = Composer(backbone or model_backbone(graphdef, context_attention_impl="xla"), space,
+        self.composer = Composer(backbone, space,
                                  self.layout_cfg,
                                  num_bins=self.num_bins, composition=composition, decode=decode, rerank=rerank,
                                  controller=None if controller is None else controller.schedule,

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dynin_jax.inference import DecodeSettings, make_decoder, model_backbone
+from dynin_jax.inference import DecodeSettings, make_decoder
 from dynin_jax.inference.fidelity import action_fidelity
 from dynin_jax.inference.policy import Policy
 
@@ -51,7 +51,7 @@ def test_cache_agrees_with_exact_decoding(checkpoint, capsys):
     policy = Policy.load(checkpoint, composition="action_only")
     layout, tokens, targets = bench.heldout_po(policy, 48, seed=777)
     a = layout.span("action")
-    bb = model_backbone(policy.graphdef)
+    bb = policy.composer.backbone
     lines = []
     for preset in ("base", "bl7", "bl35"):
         out = {}
