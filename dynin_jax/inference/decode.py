@@ -157,7 +157,8 @@ class Backbone:
 
     forward(params, tokens int32[B, L]) -> hidden [B, L, D]
     head(params, hidden [B, T, D], start, stop) -> logits f32[B, T, stop - start]
-    forward_kv(params, tokens) -> (hidden [B, L, D], KVCache over L)          (cache='prefix' only)
+    forward_kv(params, tokens) -> (hidden [B, L, D], KVCache over L' >= L rows: the L tokens', then any
+        padding rows, which its `valid` marks False)                           (cache='prefix' only)
     forward_context(params, tokens [B, A], positions int32[A], cache) -> hidden [B, A, D]
     """
 
@@ -218,9 +219,7 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
         n = t.shape[1]
         tp, valid, pad = padded(t)
         hidden, kv = model_lib.forward_with_kv(graphdef, state(p), tp, valid, **kw(p))
-        if not pad:
-            return hidden, kv
-        return hidden[:, :n], model_lib.KVCache(kv.k[:, :, :, :n], kv.v[:, :, :, :n], None)
+        return hidden[:, :n], kv  # K/V keep the padded rows (valid False there): slicing would copy them
 
     def forward_context(p, t, pos, c):
         n = t.shape[1]
@@ -401,7 +400,16 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
 
     def full_hidden_and_cache(params, tokens):
         hidden, kv = backbone.forward_kv(params, tokens)
-        return hidden[:, tgt_idx], model_lib.take_positions(kv, ctx_idx)
+        return hidden[:, tgt_idx], context_of(kv)
+
+    def context_of(kv):
+        """Every computed row stays in the cache; rows that are not context are masked out as keys.
+        Gathering the context rows instead copied the whole K/V once per query (~1 GB each for 8b,
+        0.75 ms on an H100); the masked rows cost the cached steps ~2 % more keys."""
+        rows = np.zeros(kv.k.shape[3], bool)
+        rows[ctx_idx] = True
+        valid = jnp.broadcast_to(jnp.asarray(rows), (kv.k.shape[1], rows.size))
+        return model_lib.KVCache(kv.k, kv.v, valid if kv.valid is None else valid & kv.valid)
 
     def cached_hidden(params, tokens, cache):
         hidden = backbone.forward_context(params, tokens[:, act_idx], act_idx, cache)

@@ -36,10 +36,15 @@ def test_padded_forwards_equal_the_unpadded_model(model, fused):
         bb = model_backbone(graphdef, fused_projections=fused, pad_rows=pad, context_attention_impl="xla")
         np.testing.assert_allclose(bb.forward(p, tokens), want_h, atol=2e-5, err_msg=f"pad {pad}")
         h, kv = bb.forward_kv(p, tokens)
-        assert kv.k.shape == want_kv.k.shape and kv.valid is None
+        rows = -(-PO_GOAL.length // pad) * pad
+        assert kv.k.shape == want_kv.k.shape[:3] + (rows, CFG.head_dim)
+        if pad == 1:
+            assert kv.valid is None
+        else:  # the padding rows stay in the cache, marked invalid
+            np.testing.assert_array_equal(kv.valid, np.arange(rows)[None].repeat(2, 0) < PO_GOAL.length)
         np.testing.assert_allclose(h, want_h, atol=2e-5)
-        np.testing.assert_allclose(kv.k, want_kv.k, atol=2e-5)
-        np.testing.assert_allclose(kv.v, want_kv.v, atol=2e-5)
+        np.testing.assert_allclose(kv.k[:, :, :, :PO_GOAL.length], want_kv.k, atol=2e-5)
+        np.testing.assert_allclose(kv.v[:, :, :, :PO_GOAL.length], want_kv.v, atol=2e-5)
         np.testing.assert_allclose(bb.forward_context(p, tokens[:, act], act, cache), want_ctx, atol=2e-5)
 
 
