@@ -114,7 +114,8 @@ def latency_run(args) -> None:
     layout = single_layout("po", lc, po_goal=True)
     emit(kind="setup", backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
          preset=args.preset, dtype=args.dtype, attention=impl, scan_layers=not args.unroll_layers,
-         projections=args.projections, pad_rows=args.pad_rows, triton_gemm=args.triton_gemm,
+         projections=args.projections, pad_rows=args.pad_rows, cached_layers=args.cached_layers,
+         triton_gemm=args.triton_gemm,
          xla_flags=os.environ.get("XLA_FLAGS", ""),
          context_attention=args.context_attention,
          seq_len=layout.length, context=layout.length - args.chunk, chunk=args.chunk, batch=args.batch,
@@ -134,7 +135,8 @@ def latency_run(args) -> None:
     tokens = jnp.asarray(build_query(layout, parts, space, args.batch))
     fused = args.projections == "fused"
     backbone = model_backbone(graphdef, context_attention_impl=args.context_attention,
-                              fused_projections=fused, pad_rows=args.pad_rows)
+                              fused_projections=fused, pad_rows=args.pad_rows,
+                              unroll_cached_layers=args.cached_layers == "unrolled")
     options = {"xla_gpu_enable_triton_gemm": True} if args.triton_gemm else DECODE_COMPILER_OPTIONS
     if fused:  # one copy of the layer weights on the device, in the 4-GEMM layout
         params = jax.block_until_ready(jax.jit(fused_decode_params)(params))
@@ -275,6 +277,8 @@ def main(argv=None):
                         "what Policy decodes with); stacked: the training layout (7)")
     p.add_argument("--fused-projections", action="store_const", const="fused", dest="projections",
                    help="same as --projections fused")
+    p.add_argument("--cached-layers", default="unrolled", choices=["unrolled", "scan"],
+                   help="layer loop of the cached steps (the full forward follows --unroll-layers)")
     p.add_argument("--pad-rows", type=int, default=8,
                    help="round every forward's token count up to this multiple (1: no padding)")
     p.add_argument("--triton-gemm", action="store_true",

@@ -179,13 +179,16 @@ def _row_padding(length: int, multiple: int) -> int:
 
 
 def model_backbone(graphdef, *, context_attention_impl: str | None = None,
-                   fused_projections: bool = False, pad_rows: int = 8) -> Backbone:
+                   fused_projections: bool = False, pad_rows: int = 8,
+                   unroll_cached_layers: bool = True) -> Backbone:
     """The transformer of `dynin_jax.model` as a Backbone. context_attention_impl: attention kernel of
     the cached steps (None = the ModelConfig's). fused_projections: the decoder's params argument is
     `fused_decode_params(params)` (layer weights in 4 GEMMs per layer instead of 7; same function).
     pad_rows: every forward runs on a token count rounded up to this multiple, the extra rows masked
     out (pads are neither keys nor kept queries; results are those of the unpadded call). XLA pads
-    bf16 GEMM operands to multiples of 8 for cuBLAS, once per GEMM and step otherwise (35 -> 40)."""
+    bf16 GEMM operands to multiples of 8 for cuBLAS, once per GEMM and step otherwise (35 -> 40).
+    unroll_cached_layers: the cached steps loop over layers in Python instead of `lax.scan` (8b on an
+    H100: 7.25 -> 6.94 ms per step; the full forward keeps the config's choice, scan was faster there)."""
     if fused_projections:
         def kw(p):
             return {"layers": p["layers"]}
@@ -228,7 +231,8 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
             pos = jnp.asarray(pos)
             pos = jnp.concatenate([pos, jnp.broadcast_to(pos[..., -1:], pos.shape[:-1] + (pad,))], axis=-1)
         hidden = model_lib.forward_with_context(graphdef, state(p), tp, c, valid, positions=pos,
-                                                attention_impl=context_attention_impl, **kw(p))[0]
+                                                attention_impl=context_attention_impl,
+                                                scan_layers=False if unroll_cached_layers else None, **kw(p))[0]
         return hidden[:, :n]
 
     return Backbone(

@@ -210,7 +210,7 @@ def final_hidden(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array,
 
 
 def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, valid,
-                   context: KVCache | None, attention_impl: str):
+                   context: KVCache | None, attention_impl: str, scan_layers: bool | None = None):
     """Like `_run_layers` (no remat: inference) but each layer also yields its K/V -> (x, k, v [L, ...])."""
     layer_fn = functools.partial(layer_forward_kv, n_heads=cfg.n_heads, head_dim=cfg.head_dim,
                                  eps=cfg.rms_eps, attention_impl=attention_impl)
@@ -223,7 +223,7 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
 
     ctx_k = None if context is None else context.k
     ctx_v = None if context is None else context.v
-    if cfg.scan_layers:
+    if cfg.scan_layers if scan_layers is None else scan_layers:
         x, (k, v) = jax.lax.scan(body, x, (layers, ctx_k, ctx_v))
         return x, k, v
     ks, vs = [], []
@@ -236,7 +236,8 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
 
 
 def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache | None,
-                attention_impl: str | None = None, layers: dict[str, jax.Array] | None = None):
+                attention_impl: str | None = None, layers: dict[str, jax.Array] | None = None,
+                scan_layers: bool | None = None):
     model = nnx.merge(graphdef, params)
     cfg = model.cfg
     tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
@@ -253,7 +254,7 @@ def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache
     if impl not in ("xla", "cudnn"):
         raise ValueError(f"attention_impl={impl!r} must be 'xla' or 'cudnn'")
     blocks = model.blocks.arrays() if layers is None else layers
-    x, k, v = _run_layers_kv(cfg, x, blocks, cos, sin, attn_mask, context, impl)
+    x, k, v = _run_layers_kv(cfg, x, blocks, cos, sin, attn_mask, context, impl, scan_layers)
     hidden = rms_norm(x, model.ln_f.scale.get_value(), cfg.rms_eps)
     return hidden, KVCache(k, v, attn_mask)
 
@@ -272,8 +273,8 @@ def forward_with_kv(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array
 
 def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array, context: KVCache,
                          attn_mask: jax.Array | None = None, *, positions: jax.Array,
-                         attention_impl: str | None = None, layers: dict[str, jax.Array] | None = None
-                         ) -> tuple[jax.Array, KVCache]:
+                         attention_impl: str | None = None, layers: dict[str, jax.Array] | None = None,
+                         scan_layers: bool | None = None) -> tuple[jax.Array, KVCache]:
     """Forward of T positions that attend to cached K/V of C other positions plus their own.
 
     tokens: int32[B, T]; positions: int[B, T] or int[T] (their RoPE positions in the full sequence,
@@ -282,13 +283,15 @@ def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.
     concatenating the cached keys; on GPU it beat cuDNN for 35 queries x 2k keys, jax_stack.md §12).
     Returns (hidden [B, T, D] after ln_f; KVCache of the T positions). With `context` taken from
     `forward_with_kv` of the same full sequence, hidden equals that forward's rows at `positions`.
-    layers: as in `forward_with_kv`.
+    layers: as in `forward_with_kv`. scan_layers: overrides ModelConfig.scan_layers for this call
+    (a Python loop over layers: the cached decode step ran 4 % faster that way on an H100).
     """
     tokens = jnp.asarray(tokens)
     positions = jnp.asarray(positions)
     if positions.ndim == 1 and tokens.ndim == 2:
         positions = jnp.broadcast_to(positions, tokens.shape)
-    return _forward_kv(graphdef, params, tokens, attn_mask, positions, context, attention_impl, layers=layers)
+    return _forward_kv(graphdef, params, tokens, attn_mask, positions, context, attention_impl, layers=layers,
+                       scan_layers=scan_layers)
 
 
 _FUSED_FROM = {"qkv_proj": ("q_proj", "k_proj", "v_proj"), "gate_up_proj": ("ff_proj", "up_proj")}

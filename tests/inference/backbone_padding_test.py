@@ -46,6 +46,8 @@ def test_padded_forwards_equal_the_unpadded_model(model, fused):
         np.testing.assert_allclose(kv.k[:, :, :, :PO_GOAL.length], want_kv.k, atol=2e-5)
         np.testing.assert_allclose(kv.v[:, :, :, :PO_GOAL.length], want_kv.v, atol=2e-5)
         np.testing.assert_allclose(bb.forward_context(p, tokens[:, act], act, cache), want_ctx, atol=2e-5)
+        scanned = model_backbone(graphdef, fused_projections=fused, pad_rows=pad, unroll_cached_layers=False)
+        np.testing.assert_allclose(scanned.forward_context(p, tokens[:, act], act, cache), want_ctx, atol=2e-5)
 
 
 @pytest.mark.parametrize("preset", ["bl7", "base"])
