@@ -119,6 +119,9 @@ def main():
                 grads = g if grads is None else add_grads(grads, g)
             return apply_fn(params, opt_state, grads, np.int32(n))
 
+        # compile every objective the schedule will use (not only update 0's) outside the timing
+        for obj in sorted(set(sched.period), key=lambda o: o.value):
+            jax.block_until_ready(grad_fns[obj](params, batches[obj], key, np.int32(0), np.int32(0), w))
         params, opt_state, _ = update(params, opt_state, 0)  # warm-up (apply compile)
         total_t, total_tok, total_flops = 0.0, 0, 0.0
         period = len(sched.period) // 4  # updates per schedule period
@@ -135,7 +138,8 @@ def main():
         emit({**common, "bench": "train_update_mixed", "requests_per_update": 4, "updates": len(times),
               "update_ms": 1e3 * total_t / len(times), "tokens_per_s": total_tok / total_t,
               "tflops_per_device": total_flops / total_t / 1e12,
-              "mfu": total_flops / total_t / (args.peak_tflops * 1e12)})
+              "mfu": total_flops / total_t / (args.peak_tflops * 1e12),
+              "times_ms": [round(1e3 * x, 2) for x in times]})
 
 
 if __name__ == "__main__":
