@@ -71,6 +71,20 @@ def test_act_returns_detokenized_chunks(policy, checkpoint):
     assert policy.act(images(2), "reach the red square").shape == (2, 5, 7)
 
 
+def test_policy_decodes_with_fused_weights_and_acts_as_the_training_layout(policy, checkpoint):
+    from dynin_jax.inference import is_fused_params
+    assert is_fused_params(policy.params) and set(policy.params["layers"]) >= {"qkv_proj", "gate_up_proj"}
+    plain = Policy.load(checkpoint[0], composition="action_only", decode=DecodeSettings.preset("bl35"),
+                        fused_projections=False)
+    assert not is_fused_params(plain.params)
+    text = ["reach the red square", "go to the blue block and grasp it"]
+    np.testing.assert_array_equal(policy.act(images(2), text), plain.act(images(2), text))
+    # a Policy built from another's (fused) params uses them as they are
+    again = Policy(policy.params, policy.graphdef, policy.space, policy.cfg, policy.stats, composition="action_only",
+                   decode=DecodeSettings.preset("bl35"))
+    assert again.params is policy.params
+
+
 def test_bad_inputs_give_clear_errors(policy, checkpoint):
     with pytest.raises(ValueError, match=r"64x64 give 64 vision tokens.*layout.image_tokens=16"):
         policy.act(images(1, size=64), ["reach the red square"])
