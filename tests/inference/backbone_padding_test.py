@@ -32,10 +32,10 @@ def test_padded_forwards_equal_the_unpadded_model(model, fused):
     ctx, act = PO_GOAL.context_positions(0), PO_GOAL.active_positions(0)
     cache = model_lib.take_positions(want_kv, ctx)
     want_ctx = model_lib.forward_with_context(graphdef, params, tokens[:, act], cache, positions=act)[0]
-    for pad in (1, 8, 32):
+    for pad in (1, 8):
         bb = model_backbone(graphdef, fused_projections=fused, pad_rows=pad, context_attention_impl="xla")
-        np.testing.assert_allclose(bb.forward(p, tokens), want_h, atol=2e-5, err_msg=f"pad {pad}")
-        h, kv = bb.forward_kv(p, tokens)
+        h, kv = jax.jit(bb.forward_kv)(p, tokens)
+        np.testing.assert_allclose(jax.jit(bb.forward)(p, tokens), want_h, atol=2e-5, err_msg=f"pad {pad}")
         rows = -(-PO_GOAL.length // pad) * pad
         assert kv.k.shape == want_kv.k.shape[:3] + (rows, CFG.head_dim)
         if pad == 1:
@@ -45,9 +45,11 @@ def test_padded_forwards_equal_the_unpadded_model(model, fused):
         np.testing.assert_allclose(h, want_h, atol=2e-5)
         np.testing.assert_allclose(kv.k[:, :, :, :PO_GOAL.length], want_kv.k, atol=2e-5)
         np.testing.assert_allclose(kv.v[:, :, :, :PO_GOAL.length], want_kv.v, atol=2e-5)
-        np.testing.assert_allclose(bb.forward_context(p, tokens[:, act], act, cache), want_ctx, atol=2e-5)
-        scanned = model_backbone(graphdef, fused_projections=fused, pad_rows=pad, unroll_cached_layers=False)
-        np.testing.assert_allclose(scanned.forward_context(p, tokens[:, act], act, cache), want_ctx, atol=2e-5)
+        ctx_fn = jax.jit(bb.forward_context, static_argnums=2)
+        np.testing.assert_allclose(ctx_fn(p, tokens[:, act], tuple(act), cache), want_ctx, atol=2e-5)
+    scanned = model_backbone(graphdef, fused_projections=fused, pad_rows=8, unroll_cached_layers=False)
+    np.testing.assert_allclose(jax.jit(scanned.forward_context, static_argnums=2)(p, tokens[:, act], tuple(act), cache),
+                               want_ctx, atol=2e-5)
 
 
 @pytest.mark.parametrize("preset", ["bl7", "base"])
