@@ -188,7 +188,7 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
     out (pads are neither keys nor kept queries; results are those of the unpadded call). XLA pads
     bf16 GEMM operands to multiples of 8 for cuBLAS, once per GEMM and step otherwise (35 -> 40).
     unroll_cached_layers: the cached steps loop over layers in Python instead of `lax.scan` (8b on an
-    H100: 7.25 -> 6.94 ms per step; the full forward keeps the config's choice, scan was faster there)."""
+    H100: 7.25 -> 7.04 ms per step; the full forward keeps the config's choice, scan was faster there)."""
     if fused_projections:
         def kw(p):
             return {"layers": p["layers"]}

@@ -284,7 +284,7 @@ def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.
     Returns (hidden [B, T, D] after ln_f; KVCache of the T positions). With `context` taken from
     `forward_with_kv` of the same full sequence, hidden equals that forward's rows at `positions`.
     layers: as in `forward_with_kv`. scan_layers: overrides ModelConfig.scan_layers for this call
-    (a Python loop over layers: the cached decode step ran 4 % faster that way on an H100).
+    (a Python loop over layers: the cached decode step ran 3 % faster that way on an H100).
     """
     tokens = jnp.asarray(tokens)
     positions = jnp.asarray(positions)
