@@ -220,7 +220,7 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
 
     def forward_kv(p, t):
         n = t.shape[1]
-        tp, valid, pad = padded(t)
+        tp, valid, _ = padded(t)
         hidden, kv = model_lib.forward_with_kv(graphdef, state(p), tp, valid, **kw(p))
         return hidden[:, :n], kv  # K/V keep the padded rows (valid False there): slicing would copy them
 
