@@ -21,6 +21,7 @@ Every line of output is one JSON object.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -35,7 +36,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from benchmarks.profile_summary import summarize, trace_calls  # noqa: E402
 from dynin_jax import model as model_lib  # noqa: E402
-from dynin_jax.inference.decode import DECODE_COMPILER_OPTIONS  # noqa: E402
+from dynin_jax.inference.decode import CACHED_ATTENTION, DECODE_COMPILER_OPTIONS  # noqa: E402
 from dynin_jax.inference import (DecodeSettings, SpanSchedule, build_query, fused_decode_params,  # noqa: E402
                                  make_decoder, model_backbone, single_layout)
 from dynin_jax.inference.layouts import instruction_span  # noqa: E402
@@ -115,7 +116,7 @@ def latency_run(args) -> None:
     emit(kind="setup", backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
          preset=args.preset, dtype=args.dtype, attention=impl, scan_layers=not args.unroll_layers,
          projections=args.projections, pad_rows=args.pad_rows, cached_layers=args.cached_layers,
-         triton_gemm=args.triton_gemm,
+         triton_gemm=args.triton_gemm, cached_attention=args.cached_attention, last_layer=args.last_layer,
          xla_flags=os.environ.get("XLA_FLAGS", ""),
          context_attention=args.context_attention,
          seq_len=layout.length, context=layout.length - args.chunk, chunk=args.chunk, batch=args.batch,
@@ -136,7 +137,10 @@ def latency_run(args) -> None:
     fused = args.projections == "fused"
     backbone = model_backbone(graphdef, context_attention_impl=args.context_attention,
                               fused_projections=fused, pad_rows=args.pad_rows,
-                              unroll_cached_layers=args.cached_layers == "unrolled")
+                              unroll_cached_layers=args.cached_layers == "unrolled",
+                              cached_attention=args.cached_attention)
+    if args.last_layer == "all":
+        backbone = dataclasses.replace(backbone, takes_rows=False)
     options = {"xla_gpu_enable_triton_gemm": True} if args.triton_gemm else DECODE_COMPILER_OPTIONS
     if fused:  # one copy of the layer weights on the device, in the 4-GEMM layout
         params = jax.block_until_ready(jax.jit(fused_decode_params)(params))
@@ -291,6 +295,12 @@ def main(argv=None):
                         "kernel-time summary (kind=profile)")
     p.add_argument("--context-attention", default="xla", choices=["xla", "cudnn"],
                    help="attention of the cached steps (35 queries x context keys)")
+    p.add_argument("--cached-attention", default="two_part", choices=list(CACHED_ATTENTION),
+                   help="two_part: cached steps attend to the read-only context cache and their own keys; "
+                        "in_place: they write their K/V into the cache and attend over it at once")
+    p.add_argument("--last-layer", default="rows", choices=["rows", "all"],
+                   help="rows: full forwards run the last layer's attention output and MLP on the target "
+                        "rows only (Backbone.takes_rows); all: on every row, then take the targets")
     p.add_argument("--evals", default="35,5.14,1.73", help="evaluation counts to report latency at")
     p.add_argument("--matmul-tflops", type=float, default=None, help="skip measuring the matmul rate")
     p.add_argument("--bandwidth-gbs", type=float, default=None, help="skip measuring the bandwidth")

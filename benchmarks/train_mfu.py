@@ -52,6 +52,9 @@ def main():
     p.add_argument("--dtype", default="bfloat16")
     p.add_argument("--attention", default="cudnn" if jax.default_backend() == "gpu" else "xla")
     p.add_argument("--remat", default="minimal")
+    p.add_argument("--layers", default="scan", choices=["scan", "unrolled"],
+                   help="scan over the stacked layer weights (default) or a Python loop over them (static "
+                        "slices: no per-layer dynamic weight slices for the GEMM fusions to copy)")
     p.add_argument("--iters", type=int, default=5)
     p.add_argument("--peak-tflops", type=float, default=989.0, help="dense bf16 peak per device")
     p.add_argument("--objectives", default="po,wm,gp,tu,mixed")
@@ -63,7 +66,7 @@ def main():
     space = TokenSpace.by_name(args.space or ("tiny" if args.preset == "tiny" else "dynin_omni"))
     num_bins = min(256, space.action_size)
     mcfg = model_lib.ModelConfig.preset(args.preset, space.total, dtype=args.dtype, attention_impl=args.attention,
-                                        remat_policy=args.remat, scan_layers=True, max_seq_len=max(4096, args.seq))
+                                        remat_policy=args.remat, scan_layers=args.layers == "scan", max_seq_len=max(4096, args.seq))
     lcfg = layout_for_seq(args.seq)
     layouts = make_layouts(lcfg)
     settings = LossSettings(num_bins, 0.2, 1e-3)
@@ -74,7 +77,8 @@ def main():
     n_params = model_lib.count_params(params)
     dev = jax.devices()[0]
     common = dict(device=dev.device_kind, backend=jax.default_backend(), jax=jax.__version__, preset=args.preset,
-                  params=n_params, batch=args.batch, dtype=args.dtype, attention=args.attention, remat=args.remat)
+                  params=n_params, batch=args.batch, dtype=args.dtype, attention=args.attention, remat=args.remat,
+                  layers=args.layers)
     key = jax.random.key(1)
     grad_fns, batches, flops = {}, {}, {}
     for obj in Objective:

@@ -160,12 +160,32 @@ class Backbone:
     forward_kv(params, tokens) -> (hidden [B, L, D], KVCache over L' >= L rows: the L tokens', then any
         padding rows, which its `valid` marks False)                           (cache='prefix' only)
     forward_context(params, tokens [B, A], positions int32[A], cache) -> hidden [B, A, D]
+    takes_rows: forward and forward_kv also accept `rows=` (static int[R]) and then return hidden
+        [B, R, D] for those rows only (the real model skips work no other row needs).
+    forward_into_cache(params, tokens [B, A], positions int32[A], cache) -> (hidden [B, A, D], cache'):
+        instead of forward_context when set: the cache has rows for the A positions (unmarked as keys),
+        each layer writes their K/V there and attends over the whole cache; the decoder carries it.
     """
 
     forward: Callable[..., jax.Array]
     head: Callable[..., jax.Array]
     forward_kv: Callable[..., Any] | None = None
     forward_context: Callable[..., jax.Array] | None = None
+    takes_rows: bool = False
+    forward_into_cache: Callable[..., Any] | None = None
+
+    def hidden_at(self, params, tokens, rows) -> jax.Array:
+        """forward's hidden at static rows int[R] -> [B, R, D]."""
+        if self.takes_rows:
+            return self.forward(params, tokens, rows=rows)
+        return self.forward(params, tokens)[:, rows]
+
+    def hidden_at_and_kv(self, params, tokens, rows):
+        """forward_kv with hidden at static rows int[R] only -> (hidden [B, R, D], KVCache)."""
+        if self.takes_rows:
+            return self.forward_kv(params, tokens, rows=rows)
+        hidden, kv = self.forward_kv(params, tokens)
+        return hidden[:, rows], kv
 
 
 # Decode programs compile with cuBLAS for every GEMM. A step multiplies a few rows (35 per sequence) by
@@ -174,13 +194,16 @@ class Backbone:
 DECODE_COMPILER_OPTIONS = {"xla_gpu_enable_triton_gemm": False}
 
 
+CACHED_ATTENTION = ("two_part", "in_place")
+
+
 def _row_padding(length: int, multiple: int) -> int:
     return (-length) % multiple if multiple > 1 else 0
 
 
 def model_backbone(graphdef, *, context_attention_impl: str | None = None,
                    fused_projections: bool = False, pad_rows: int = 8,
-                   unroll_cached_layers: bool = True) -> Backbone:
+                   unroll_cached_layers: bool = True, cached_attention: str = "two_part") -> Backbone:
     """The transformer of `dynin_jax.model` as a Backbone. context_attention_impl: attention kernel of
     the cached steps (None = the ModelConfig's). fused_projections: the decoder's params argument is
     `fused_decode_params(params)` (layer weights in 4 GEMMs per layer instead of 7; same function).
@@ -188,7 +211,12 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
     out (pads are neither keys nor kept queries; results are those of the unpadded call). XLA pads
     bf16 GEMM operands to multiples of 8 for cuBLAS, once per GEMM and step otherwise (35 -> 40).
     unroll_cached_layers: the cached steps loop over layers in Python instead of `lax.scan` (8b on an
-    H100: 7.25 -> 7.04 ms per step; the full forward keeps the config's choice, scan was faster there)."""
+    H100: 7.25 -> 7.04 ms per step; the full forward keeps the config's choice, scan was faster there).
+    cached_attention: "two_part" (cached steps attend to the read-only context cache and to their own
+    keys, two softmax parts) or "in_place" (`forward_into_cache`: they write their K/V into the cache
+    rows of their positions and attend over the whole cache at once; same results)."""
+    if cached_attention not in CACHED_ATTENTION:
+        raise ValueError(f"cached_attention={cached_attention!r} must be one of {CACHED_ATTENTION}")
     if fused_projections:
         def kw(p):
             return {"layers": p["layers"]}
@@ -211,18 +239,32 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
                                  (tokens.shape[0], tokens.shape[1] + pad))
         return jnp.pad(tokens, ((0, 0), (0, pad))), valid, pad
 
-    def forward(p, t):
+    def out_rows(rows, n, pad):
+        """rows of the padded sequence to compute the last layer for: `rows`, then the pad rows (their
+        results are dropped) up to a multiple of pad_rows, so its GEMMs need no operand padding."""
+        rows = np.asarray(rows, np.int64)
+        extra = min(_row_padding(rows.size, pad_rows), pad)
+        return np.concatenate([rows, np.arange(n, n + extra)]) if extra else rows
+
+    def forward(p, t, rows=None):
         n = t.shape[1]
-        tp, valid, _ = padded(t)
+        tp, valid, pad = padded(t)
+        if rows is not None:  # the K/V-free forward has no row restriction; unused K/V are dropped by XLA
+            r = np.asarray(rows)
+            h = model_lib.forward_with_kv(graphdef, state(p), tp, valid, out_rows=out_rows(r, n, pad), **kw(p))[0]
+            return h[:, :r.size]
         if fused_projections:  # the fused layout has no K/V-free forward; unused K/V are dropped by XLA
             return model_lib.forward_with_kv(graphdef, state(p), tp, valid, **kw(p))[0][:, :n]
         return model_lib.final_hidden(graphdef, p, tp, valid)[:, :n]
 
-    def forward_kv(p, t):
+    def forward_kv(p, t, rows=None):
         n = t.shape[1]
-        tp, valid, _ = padded(t)
-        hidden, kv = model_lib.forward_with_kv(graphdef, state(p), tp, valid, **kw(p))
-        return hidden[:, :n], kv  # K/V keep the padded rows (valid False there): slicing would copy them
+        tp, valid, pad = padded(t)
+        r = None if rows is None else np.asarray(rows)
+        hidden, kv = model_lib.forward_with_kv(graphdef, state(p), tp, valid,
+                                               out_rows=None if r is None else out_rows(r, n, pad), **kw(p))
+        # K/V keep the padded rows (valid False there): slicing would copy them
+        return hidden[:, :n if r is None else r.size], kv
 
     def forward_context(p, t, pos, c):
         n = t.shape[1]
@@ -235,11 +277,23 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
                                                 scan_layers=False if unroll_cached_layers else None, **kw(p))[0]
         return hidden[:, :n]
 
+    def forward_into_cache(p, t, pos, c):
+        n = t.shape[1]
+        tp, valid, pad = padded(t)
+        pos = np.asarray(pos)
+        pos_p = np.concatenate([pos, np.full(pad, pos[-1])]) if pad else pos
+        hidden, c = model_lib.forward_into_cache(graphdef, state(p), tp, c, valid, positions=jnp.asarray(pos_p),
+                                                 rows=pos, attention_impl=context_attention_impl,
+                                                 scan_layers=False if unroll_cached_layers else None, **kw(p))
+        return hidden[:, :n], c
+
     return Backbone(
         forward=forward,
         head=lambda p, h, lo, hi: model_lib.project_logits(state(p), h, lo, hi),
         forward_kv=forward_kv,
-        forward_context=forward_context)
+        forward_context=forward_context,
+        takes_rows=True,
+        forward_into_cache=forward_into_cache if cached_attention == "in_place" else None)
 
 
 def is_fused_params(params) -> bool:
@@ -400,11 +454,11 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
         raise ValueError(f"layout {layout.name}: refresh_window={settings.refresh_window} leaves no context to cache")
 
     def full_hidden(params, tokens):
-        return backbone.forward(params, tokens)[:, tgt_idx]
+        return backbone.hidden_at(params, tokens, tgt_idx)
 
     def full_hidden_and_cache(params, tokens):
-        hidden, kv = backbone.forward_kv(params, tokens)
-        return hidden[:, tgt_idx], context_of(kv)
+        hidden, kv = backbone.hidden_at_and_kv(params, tokens, tgt_idx)
+        return hidden, context_of(kv)
 
     def context_of(kv):
         """Every computed row stays in the cache; rows that are not context are masked out as keys.
@@ -415,9 +469,15 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
         valid = jnp.broadcast_to(jnp.asarray(rows), (kv.k.shape[1], rows.size))
         return model_lib.KVCache(kv.k, kv.v, valid if kv.valid is None else valid & kv.valid)
 
+    in_place = use_cache and backbone.forward_into_cache is not None
+
     def cached_hidden(params, tokens, cache):
-        hidden = backbone.forward_context(params, tokens[:, act_idx], act_idx, cache)
-        return hidden[:, tgt_in_act]
+        """-> (target hidden, the cache to use next: updated in place, or the same one)."""
+        if in_place:
+            hidden, cache = backbone.forward_into_cache(params, tokens[:, act_idx], act_idx, cache)
+        else:
+            hidden = backbone.forward_context(params, tokens[:, act_idx], act_idx, cache)
+        return hidden[:, tgt_in_act], cache
 
     def commit_step(params, state, hidden_t, cparams=None):
         """Logits -> sample -> commit for every span; returns the new state (without the cache) and
@@ -484,24 +544,29 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
             return (st[0] < cap) & jnp.any(st[2])
 
         def body(carry):
-            # without refresh the cache is a loop invariant closed over, not carried
-            st, refresh_state, buf = carry
+            # the cache is carried when steps write into it (in place) or a refresh may replace it;
+            # otherwise it is a loop invariant closed over
+            st, loop_cache, buf = carry
             if not use_cache:
                 hidden_t = full_hidden(params, st[1])
             elif not settings.refresh_blocks:
-                hidden_t = cached_hidden(params, st[1], cache)
+                hidden_t, c = cached_hidden(params, st[1], loop_cache if in_place else cache)
+                loop_cache = c if in_place else loop_cache
             else:
-                cur, cache_block = refresh_state
+                cur, cache_block = loop_cache
                 block = _action_block_of(plans, st[2])
                 hidden_t, cur = jax.lax.cond(
                     jnp.any(block != cache_block), lambda c: full_hidden_and_cache(params, st[1]),
-                    lambda c: (cached_hidden(params, st[1], c), c), cur)
-                refresh_state = (cur, block)
+                    lambda c: cached_hidden(params, st[1], c), cur)
+                loop_cache = (cur, block)
             new_st, rec = commit_step(params, st, hidden_t, cparams)
-            return new_st, refresh_state, write_trace(buf, rec, st[0])
+            return new_st, loop_cache, write_trace(buf, rec, st[0])
 
-        refresh_state = (cache, _action_block_of(plans, masked)) if use_cache and settings.refresh_blocks else ()
-        state, _, trace = jax.lax.while_loop(cond, body, (state, refresh_state, trace))
+        if use_cache and settings.refresh_blocks:
+            loop_cache = (cache, _action_block_of(plans, masked))
+        else:
+            loop_cache = cache if in_place else ()
+        state, _, trace = jax.lax.while_loop(cond, body, (state, loop_cache, trace))
         step, tokens, masked, conf_out, step_out, probs_out, evals, _ = state
         spans = {}
         for i, p in enumerate(plans):

@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dynin_jax.inference.decode import Backbone
 from dynin_jax.inference.layouts import DecodeLayout
@@ -113,7 +114,7 @@ def wm_energy(backbone: Backbone, params, wm_layout: DecodeLayout, wm_tokens, ac
     rows = jnp.broadcast_to(wm_tokens[:, None], (b, c, wm_layout.length))
     rows = rows.at[:, :, act.slice].set(action_candidates)
     rows = rows.reshape(b * c, wm_layout.length)
-    hidden = backbone.forward(params, rows)[:, tgt.slice]
+    hidden = backbone.hidden_at(params, rows, np.arange(tgt.start, tgt.stop))
     logp = jax.nn.log_softmax(backbone.head(params, hidden, *vocab).astype(jnp.float32), axis=-1)
     y = jnp.repeat(reference - vocab[0], c, axis=0)
     nll = -jnp.take_along_axis(logp, y[..., None], axis=-1)[..., 0]

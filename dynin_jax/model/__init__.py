@@ -11,6 +11,7 @@ from dynin_jax.model.transformer import (
     apply,
     count_params,
     final_hidden,
+    forward_into_cache,
     forward_with_context,
     forward_with_kv,
     fuse_projections,
@@ -23,7 +24,7 @@ from dynin_jax.model.transformer import (
 
 __all__ = [
     "KVCache", "PARAM_PATHS", "PRESETS", "REMAT_POLICIES", "ModelConfig", "Transformer", "abstract_params",
-    "activation_sharding", "apply", "constrain", "count_params", "final_hidden", "forward_with_context",
+    "activation_sharding", "apply", "constrain", "count_params", "final_hidden", "forward_into_cache", "forward_with_context",
     "forward_with_kv", "fuse_projections", "init", "init_params", "logical_to_spec", "param_logical_axes",
     "project_logits", "take_positions", "without_layer_arrays",
 ]

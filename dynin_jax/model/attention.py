@@ -43,6 +43,25 @@ def dot_product_attention(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Arra
     return jnp.where(valid[:, :, None, None], out, jnp.zeros((), out.dtype))
 
 
+def attention_over_keys(q_brnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Array, key_valid_bs: jax.Array | None,
+                        impl: str = "xla") -> jax.Array:
+    """R queries (any subset of rows, all computed as real) attend to S keys; non-causal, scale 1/sqrt(H).
+
+    key_valid_bs: bool[B, S] (True = real key) or None. For "cudnn" the real keys must be a left-aligned
+    prefix (they are passed as sequence lengths). Returns [B, R, N, H] in the dtype of q; a row of
+    `dot_product_attention` over the same keys equals the same row here.
+    """
+    scale = 1.0 / float(np.sqrt(q_brnh.shape[-1]))
+    if impl == "cudnn":
+        lengths = None if key_valid_bs is None else jnp.sum(key_valid_bs, axis=-1, dtype=jnp.int32)
+        return jax.nn.dot_product_attention(q_brnh, k_bsnh, v_bsnh, scale=scale, key_value_seq_lengths=lengths,
+                                            implementation="cudnn")
+    if impl != "xla":
+        raise ValueError(f"attention impl={impl!r} must be 'xla' or 'cudnn'")
+    mask = None if key_valid_bs is None else key_valid_bs.astype(bool)[:, None, None, :]
+    return jax.nn.dot_product_attention(q_brnh, k_bsnh, v_bsnh, scale=scale, mask=mask, implementation="xla")
+
+
 def attention_with_context(q_btnh: jax.Array, k_btnh: jax.Array, v_btnh: jax.Array, valid_bt: jax.Array | None,
                            k_ctx_bnch: jax.Array, v_ctx_bnch: jax.Array, valid_ctx_bc: jax.Array | None,
                            impl: str = "xla") -> jax.Array:
@@ -108,3 +127,37 @@ def _two_part_attention(q, k_a, v_a, valid_a, k_b, v_b, valid_b, scale):
     out = (jnp.einsum("bnts,bnsh->btnh", (pa / den).astype(dt), v_a.astype(dt), preferred_element_type=jnp.float32)
            + jnp.einsum("bnts,bsnh->btnh", (pb / den).astype(dt), v_b, preferred_element_type=jnp.float32))
     return out.astype(q.dtype)
+
+
+def attention_over_cache(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array, key_valid_bs: jax.Array | None,
+                         impl: str = "xla") -> jax.Array:
+    """T queries attend to the S rows of a cache in its own layout (non-causal, scale 1/sqrt(H)).
+
+    q_btnh: [B, T, N, H]; k_bnsh, v_bnsh: [B, N, S, H] (KVCache layout, the queries' own keys already
+    written into their rows); key_valid_bs: bool[B, S] or None. One softmax over all keys.
+    impl: "xla" (any mask) or "cudnn" (GPU flash attention reading the cache as stored, BNSH; the
+    valid keys must be a left-aligned prefix: they are passed as sequence lengths).
+    Returns [B, T, N, H] in the dtype of q.
+    """
+    scale = 1.0 / float(np.sqrt(q_btnh.shape[-1]))
+    valid = None if key_valid_bs is None else key_valid_bs.astype(bool)
+    if impl == "cudnn":
+        from jax._src.cudnn.fused_attention_stablehlo import MaskType
+        from jax._src.cudnn.fused_attention_stablehlo import dot_product_attention as cudnn_attention
+        b, t = q_btnh.shape[:2]
+        kv_len = (jnp.full((b,), k_bnsh.shape[2], jnp.int32) if valid is None
+                  else jnp.sum(valid, axis=-1, dtype=jnp.int32))
+        out = cudnn_attention(jnp.swapaxes(q_btnh, 1, 2), k_bnsh.astype(q_btnh.dtype), v_bnsh.astype(q_btnh.dtype),
+                              None, None, jnp.full((b,), t, jnp.int32), kv_len, scale=scale,
+                              mask_type=MaskType.PADDING, qkv_layout="BNTH")
+        return jnp.swapaxes(out, 1, 2)
+    if impl != "xla":
+        raise ValueError(f"attention impl={impl!r} must be 'xla' or 'cudnn'")
+    x = jnp.einsum("btnh,bnsh->bnts", q_btnh, k_bnsh.astype(q_btnh.dtype), preferred_element_type=jnp.float32) * scale
+    if valid is not None:
+        x = jnp.where(valid[:, None, None, :], x, -jnp.inf)
+    m = jnp.max(x, axis=-1, keepdims=True)
+    p = jnp.exp(x - jnp.where(jnp.isfinite(m), m, 0.0))
+    den = jnp.sum(p, axis=-1, keepdims=True)
+    p = (p / jnp.where(den > 0, den, 1.0)).astype(v_bnsh.dtype)
+    return jnp.einsum("bnts,bnsh->btnh", p, v_bnsh, preferred_element_type=jnp.float32).astype(q_btnh.dtype)

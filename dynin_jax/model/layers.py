@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 
-from dynin_jax.model.attention import attention_with_context, dot_product_attention
+from dynin_jax.model.attention import (attention_over_cache, attention_over_keys, attention_with_context,
+                                      dot_product_attention)
 from dynin_jax.model.partitioning import constrain
 
 # Per-layer parameter names, in the order of the block (also the keys of the per-layer dict).
@@ -108,18 +109,55 @@ def layer_forward(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax.Ar
 
 def layer_forward_kv(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax.Array, sin_blh: jax.Array,
                      valid_bl: jax.Array | None, *, n_heads: int, head_dim: int, eps: float,
-                     attention_impl: str, context_kv: tuple | None = None
+                     attention_impl: str, context_kv: tuple | None = None, out_rows=None
                      ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """One block that also returns its own K/V (k after RoPE): (x_out [B, T, D], k, v [B, T, N, H]).
 
     context_kv: None (attend to the T positions themselves, i.e. `layer_forward`), or
       (k_ctx [B, N, C, H], v_ctx [B, N, C, H], valid_ctx bool[B, C] | None): cached keys/values of C
       other positions; the T queries attend to those C keys plus their own T keys (bidirectional).
+    out_rows: None, or static row indices int[R] (no context_kv): x_out is [B, R, D], those rows of the
+      full result (pad rows too: their attention output is zero, as in the full forward); K/V still
+      cover all T rows.
     """
     q, k, v = attention_inputs(x_btd, layer, cos_blh, sin_blh, n_heads=n_heads, head_dim=head_dim, eps=eps)
+    if out_rows is not None:
+        if context_kv is not None:
+            raise ValueError("layer_forward_kv: out_rows needs context_kv=None")
+        ctx = attention_over_keys(q[:, out_rows], k, v, valid_bl, attention_impl)
+        if valid_bl is not None:
+            ctx = jnp.where(valid_bl[:, out_rows, None, None], ctx, jnp.zeros((), ctx.dtype))
+        return attention_output_and_mlp(x_btd[:, out_rows], ctx, layer, eps=eps), k, v
     if context_kv is None:
         ctx = dot_product_attention(q, k, v, valid_bl, attention_impl)
     else:
         k_ctx, v_ctx, valid_ctx = context_kv
         ctx = attention_with_context(q, k, v, valid_bl, k_ctx, v_ctx, valid_ctx, attention_impl)
     return attention_output_and_mlp(x_btd, ctx, layer, eps=eps), k, v
+
+
+def layer_forward_into_cache(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax.Array, sin_blh: jax.Array,
+                             valid_bt: jax.Array | None, k_all: jax.Array, v_all: jax.Array, index,
+                             runs: tuple[tuple[int, int, int], ...], key_valid_bs: jax.Array | None, *,
+                             n_heads: int, head_dim: int, eps: float, attention_impl: str
+                             ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One block of a cached step whose own K/V go into the cache before it attends (one softmax).
+
+    k_all, v_all: the whole cache [L, B, N, S, H]; index: this layer (int or traced int32).
+    runs: static (first token, first cache row, count) triples: token rows t0..t0+count-1 are written
+    to cache rows r0.. of layer `index` (rows not named, e.g. padding, are not written).
+    key_valid_bs: bool[B, S] of the cache after the write, or None. Returns (x_out, k_all, v_all).
+    """
+    q, k, v = attention_inputs(x_btd, layer, cos_blh, sin_blh, n_heads=n_heads, head_dim=head_dim, eps=eps)
+    kt, vt = jnp.swapaxes(k, 1, 2).astype(k_all.dtype), jnp.swapaxes(v, 1, 2).astype(v_all.dtype)
+    zero = jnp.zeros((), jnp.int32)
+    for t0, r0, n in runs:
+        start = (jnp.asarray(index, jnp.int32), zero, zero, jnp.int32(r0), zero)
+        k_all = jax.lax.dynamic_update_slice(k_all, kt[None, :, :, t0:t0 + n], start)
+        v_all = jax.lax.dynamic_update_slice(v_all, vt[None, :, :, t0:t0 + n], start)
+    k_l = jax.lax.dynamic_index_in_dim(k_all, index, keepdims=False)
+    v_l = jax.lax.dynamic_index_in_dim(v_all, index, keepdims=False)
+    ctx = attention_over_cache(q, k_l, v_l, key_valid_bs, attention_impl)
+    if valid_bt is not None:
+        ctx = jnp.where(valid_bt[:, :, None, None], ctx, jnp.zeros((), ctx.dtype))
+    return attention_output_and_mlp(x_btd, ctx, layer, eps=eps), k_all, v_all

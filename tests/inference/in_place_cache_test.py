@@ -1,0 +1,89 @@
+"""Cached steps that write their own K/V into the cache before attending (`forward_into_cache`,
+`model_backbone(cached_attention="in_place")`): one softmax over the whole cache must give the full
+forward's rows (stale values in the written rows do not leak), leave every other row as it was, and
+decode the same tokens as the two-part attention over a read-only cache."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dynin_jax import model as model_lib
+from dynin_jax.inference import DecodeSettings, fused_decode_params, make_decoder, model_backbone
+from dynin_jax.model.transformer import row_runs
+
+from inference_fakes import NUM_BINS, PO_GOAL, SPACE, po_goal_query
+
+CFG = model_lib.ModelConfig.tiny(SPACE.total, init_std=0.15)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return model_lib.init(CFG, jax.random.key(2))
+
+
+def test_row_runs_split_rows_into_consecutive_runs():
+    assert row_runs([3, 4, 5, 9, 10, 2]) == ((0, 3, 3), (3, 9, 2), (5, 2, 1))
+    assert row_runs([7]) == ((0, 7, 1),)
+
+
+@pytest.mark.parametrize("scan", [True, False])
+@pytest.mark.parametrize("fused", [False, True])
+def test_in_place_step_equals_the_full_forward(model, scan, fused):
+    _, params = model
+    graphdef = model_lib.init(dataclasses.replace(CFG, scan_layers=scan), jax.random.key(2))[0]
+    kw = {}
+    if fused:
+        f = fused_decode_params(params)
+        params, kw = f["state"], {"layers": f["layers"]}
+    tokens = jnp.asarray(po_goal_query(2, seed=7))
+    want_h, kv = model_lib.forward_with_kv(graphdef, params, tokens, **kw)
+    act = PO_GOAL.active_positions(0)
+    rows = np.zeros(PO_GOAL.length, bool)
+    rows[PO_GOAL.context_positions(0)] = True
+    stale = 1e3 * jax.random.normal(jax.random.key(9), kv.k.shape, kv.k.dtype)  # garbage in the target rows
+    keep = jnp.asarray(rows)[None, None, None, :, None]
+    cache = model_lib.KVCache(jnp.where(keep, kv.k, stale), jnp.where(keep, kv.v, -stale),
+                              jnp.broadcast_to(jnp.asarray(rows), (2, rows.size)))
+    fn = jax.jit(lambda t, c: model_lib.forward_into_cache(graphdef, params, t, c, positions=act, rows=act, **kw))
+    h, new = fn(tokens[:, act], cache)
+    np.testing.assert_allclose(h, want_h[:, act], atol=2e-5)
+    np.testing.assert_allclose(new.k, kv.k, atol=2e-5)  # written rows are the step's own K/V, others untouched
+    np.testing.assert_allclose(new.v, kv.v, atol=2e-5)
+    np.testing.assert_array_equal(new.valid, cache.valid)
+    two_part = model_lib.forward_with_context(graphdef, params, tokens[:, act],
+                                              model_lib.take_positions(kv, PO_GOAL.context_positions(0)),
+                                              positions=act, **kw)[0]
+    np.testing.assert_allclose(h, two_part, atol=2e-5)
+
+
+@pytest.mark.parametrize("preset,refresh", [("bl7", False), ("base", False), ("bl7", True)])
+def test_in_place_decoder_commits_the_same_tokens(model, preset, refresh):
+    graphdef, params = model
+    tokens = po_goal_query(3, seed=8)
+    settings = DecodeSettings.preset(preset).replace(refresh_blocks=refresh)
+    out = {}
+    for mode in ("two_part", "in_place"):
+        bb = model_backbone(graphdef, cached_attention=mode)
+        assert (bb.forward_into_cache is not None) == (mode == "in_place")
+        out[mode] = make_decoder(bb, PO_GOAL, SPACE, settings, num_bins=NUM_BINS)(params, tokens, jax.random.key(4))
+    np.testing.assert_array_equal(out["in_place"].tokens, out["two_part"].tokens)
+    np.testing.assert_array_equal(out["in_place"].evals, out["two_part"].evals)
+    np.testing.assert_allclose(out["in_place"].spans["action"].confidence, out["two_part"].spans["action"].confidence,
+                               atol=1e-5)
+
+
+def test_bad_rows_and_modes_are_named(model):
+    graphdef, params = model
+    tokens = jnp.asarray(po_goal_query(1))
+    _, kv = model_lib.forward_with_kv(graphdef, params, tokens)
+    act = PO_GOAL.active_positions(0)
+    with pytest.raises(ValueError, match="rows must be 1-D with 1..35 cache rows in \\[0, 86\\)"):
+        model_lib.forward_into_cache(graphdef, params, tokens[:, act], kv, positions=act, rows=act + 60)
+    with pytest.raises(ValueError, match="KV cache k .* must be \\[L=4, B=1, N=4, S, H=32\\]"):
+        model_lib.forward_into_cache(graphdef, params, tokens[:, act], kv._replace(k=kv.k[:1], v=kv.v[:1]),
+                                     positions=act, rows=act)
+    with pytest.raises(ValueError, match="cached_attention='inplace' must be one of \\('two_part', 'in_place'\\)"):
+        model_backbone(graphdef, cached_attention="inplace")
