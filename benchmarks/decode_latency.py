@@ -21,7 +21,6 @@ Every line of output is one JSON object.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -138,9 +137,7 @@ def latency_run(args) -> None:
     backbone = model_backbone(graphdef, context_attention_impl=args.context_attention,
                               fused_projections=fused, pad_rows=args.pad_rows,
                               unroll_cached_layers=args.cached_layers == "unrolled",
-                              cached_attention=args.cached_attention)
-    if args.last_layer == "all":
-        backbone = dataclasses.replace(backbone, takes_rows=False)
+                              cached_attention=args.cached_attention, last_layer_rows=args.last_layer == "rows")
     options = {"xla_gpu_enable_triton_gemm": True} if args.triton_gemm else DECODE_COMPILER_OPTIONS
     if fused:  # one copy of the layer weights on the device, in the 4-GEMM layout
         params = jax.block_until_ready(jax.jit(fused_decode_params)(params))
@@ -295,12 +292,12 @@ def main(argv=None):
                         "kernel-time summary (kind=profile)")
     p.add_argument("--context-attention", default="xla", choices=["xla", "cudnn"],
                    help="attention of the cached steps (35 queries x context keys)")
-    p.add_argument("--cached-attention", default="two_part", choices=list(CACHED_ATTENTION),
+    p.add_argument("--cached-attention", default="in_place", choices=list(CACHED_ATTENTION),
                    help="two_part: cached steps attend to the read-only context cache and their own keys; "
                         "in_place: they write their K/V into the cache and attend over it at once")
-    p.add_argument("--last-layer", default="rows", choices=["rows", "all"],
-                   help="rows: full forwards run the last layer's attention output and MLP on the target "
-                        "rows only (Backbone.takes_rows); all: on every row, then take the targets")
+    p.add_argument("--last-layer", default="all", choices=["rows", "all"],
+                   help="all: full forwards run every layer on every row, then take the targets; rows: the "
+                        "last layer's attention output and MLP on the target rows only (last_layer_rows)")
     p.add_argument("--evals", default="35,5.14,1.73", help="evaluation counts to report latency at")
     p.add_argument("--matmul-tflops", type=float, default=None, help="skip measuring the matmul rate")
     p.add_argument("--bandwidth-gbs", type=float, default=None, help="skip measuring the bandwidth")

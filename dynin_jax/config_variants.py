@@ -71,8 +71,14 @@ def visible_gpus() -> list[str]:
 def worker_environ(renderer: str = "auto", index: int | None = None) -> dict:
     """Environment of a spawned C MuJoCo worker: off the accelerator unless it renders with MJX-Warp. A
     rendering worker with an `index` on a machine with several GPUs sees one of them (round robin), so a
-    hundred workers do not each open a context on every GPU."""
+    hundred workers do not each open a context on every GPU; it runs Warp without CUDA-graph capture
+    (DYNIN_WARP_GRAPH_MODE=none) unless the parent's environment sets a mode."""
+    import os
     env = dict(GPU_SHARING_WORKER_ENV if renderer == "warp" else CPU_WORKER_ENV)
+    if renderer == "warp":
+        # a worker builds one renderer per task it serves; Warp's own CUDA-graph capture failed at the
+        # second ("unknown capture stream", 2,000-episode run on an H100), so it is off unless chosen
+        env["DYNIN_WARP_GRAPH_MODE"] = os.environ.get("DYNIN_WARP_GRAPH_MODE", "none")
     if renderer == "warp" and index is not None:
         gpus = visible_gpus()
         if len(gpus) > 1:

@@ -203,7 +203,8 @@ def _row_padding(length: int, multiple: int) -> int:
 
 def model_backbone(graphdef, *, context_attention_impl: str | None = None,
                    fused_projections: bool = False, pad_rows: int = 8,
-                   unroll_cached_layers: bool = True, cached_attention: str = "two_part") -> Backbone:
+                   unroll_cached_layers: bool = True, cached_attention: str = "in_place",
+                   last_layer_rows: bool = False) -> Backbone:
     """The transformer of `dynin_jax.model` as a Backbone. context_attention_impl: attention kernel of
     the cached steps (None = the ModelConfig's). fused_projections: the decoder's params argument is
     `fused_decode_params(params)` (layer weights in 4 GEMMs per layer instead of 7; same function).
@@ -212,9 +213,13 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
     bf16 GEMM operands to multiples of 8 for cuBLAS, once per GEMM and step otherwise (35 -> 40).
     unroll_cached_layers: the cached steps loop over layers in Python instead of `lax.scan` (8b on an
     H100: 7.25 -> 7.04 ms per step; the full forward keeps the config's choice, scan was faster there).
-    cached_attention: "two_part" (cached steps attend to the read-only context cache and to their own
-    keys, two softmax parts) or "in_place" (`forward_into_cache`: they write their K/V into the cache
-    rows of their positions and attend over the whole cache at once; same results)."""
+    cached_attention: "in_place" (`forward_into_cache`: cached steps write their K/V into the cache rows of
+    their positions and attend over the whole cache with one softmax; 8b on an H100: 6.9 -> 6.4-6.8 ms
+    per step) or "two_part" (they attend to the read-only context cache and to their own keys, two
+    softmax parts). Same results.
+    last_layer_rows: full forwards run the last layer's attention output and MLP on the target rows only
+    (`takes_rows`; same results). Off by default: measured slower for the 8b prefill on an H100
+    (54.7 vs 52.8 ms), its layer loop costs more than the skipped ~1/32 of the FLOPs saves."""
     if cached_attention not in CACHED_ATTENTION:
         raise ValueError(f"cached_attention={cached_attention!r} must be one of {CACHED_ATTENTION}")
     if fused_projections:
@@ -292,7 +297,7 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
         head=lambda p, h, lo, hi: model_lib.project_logits(state(p), h, lo, hi),
         forward_kv=forward_kv,
         forward_context=forward_context,
-        takes_rows=True,
+        takes_rows=last_layer_rows,
         forward_into_cache=forward_into_cache if cached_attention == "in_place" else None)
 
 

@@ -109,8 +109,9 @@ class Policy:
             # of the weights is kept, in that layout. Already-fused params (another Policy's) pass through.
             if fused_projections and not is_fused_params(params):
                 params = jax.jit(fused_decode_params)(params)
-            # cached steps attend with XLA's two-part softmax whatever the full forward's kernel: for a few
-            # query rows over a long cache it beat cuDNN on an H100 (35 x 2083 keys: 162 vs 208 us, jax_stack.md §12)
+            # cached steps attend with XLA's softmax whatever the full forward's kernel (model_backbone's
+            # default: their K/V written into the cache in place, one softmax over it): for a few query rows
+            # over a long cache it beat cuDNN on an H100 (8b step 6.4 vs 7.4 ms, benchmarks/RESULTS.md)
             backbone = model_backbone(graphdef, context_attention_impl="xla",
                                       fused_projections=is_fused_params(params))
         self.params, self.graphdef, self.space, self.cfg = params, graphdef, space, train_cfg

@@ -237,17 +237,19 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
         if out_rows is None:
             x, (k, v) = jax.lax.scan(body, x, (layers, ctx_k, ctx_v))
             return x, k, v
-        # Scan the first L-1 layers by index over the whole stacks (slicing the stacks [:-1] would
+        # Loop over the first L-1 layers by index into the whole stacks (slicing the stacks [:-1] would
         # copy them), writing K/V into full [L, ...] buffers in place; then the row-restricted last layer.
-        def step(carry, i):
+        # fori_loop: the index is the loop counter itself (an index read from an arange made the 8b
+        # prefill 61.5 ms on an H100; this loop 54.7 ms, still slower than the plain scan's 52.8 ms).
+        def step(i, carry):
             x_, kb, vb = carry
             take = lambda a: None if a is None else jax.lax.dynamic_index_in_dim(a, i, keepdims=False)  # noqa: E731
             x_, (k, v) = body(x_, (jax.tree.map(take, layers), take(ctx_k), take(ctx_v)))
             return (x_, jax.lax.dynamic_update_index_in_dim(kb, k, i, 0),
-                    jax.lax.dynamic_update_index_in_dim(vb, v, i, 0)), None
+                    jax.lax.dynamic_update_index_in_dim(vb, v, i, 0))
         b, t = x.shape[:2]
         buf = jnp.zeros((n, b, cfg.n_heads, t, cfg.head_dim), x.dtype)
-        (x, kb, vb), _ = jax.lax.scan(step, (x, buf, buf), jnp.arange(n - 1))
+        x, kb, vb = jax.lax.fori_loop(0, n - 1, step, (x, buf, buf))
         x, (k, v) = body(x, last(n - 1), out_rows)
         return x, kb.at[n - 1].set(k), vb.at[n - 1].set(v)
     ks, vs = [], []
@@ -377,11 +379,11 @@ def forward_into_cache(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Ar
                                  n_heads=cfg.n_heads, head_dim=cfg.head_dim, eps=cfg.rms_eps, attention_impl=impl)
     k_all, v_all = cache.k, cache.v
     if cfg.scan_layers if scan_layers is None else scan_layers:
-        def step(carry, i):
+        def step(i, carry):  # the index is the loop counter (see _run_layers_kv)
             x_, ka, va = carry
             layer = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), blocks)
-            return layer_fn(x_, layer, cos, sin, attn_mask, ka, va, i), None
-        (x, k_all, v_all), _ = jax.lax.scan(step, (x, k_all, v_all), jnp.arange(cfg.n_layers))
+            return layer_fn(x_, layer, cos, sin, attn_mask, ka, va, i)
+        x, k_all, v_all = jax.lax.fori_loop(0, cfg.n_layers, step, (x, k_all, v_all))
     else:
         for i in range(cfg.n_layers):
             x, k_all, v_all = layer_fn(x, jax.tree.map(lambda a: a[i], blocks), cos, sin, attn_mask, k_all, v_all, i)

@@ -55,7 +55,7 @@ def test_backbone_rows_and_their_padding(model):
     tgt = PO_GOAL.target_positions()
     assert tgt.size % 8 and PO_GOAL.length % 8  # 35 rows of 86: the row set is padded with pad rows
     for pad in (1, 8):
-        bb = model_backbone(graphdef, pad_rows=pad)
+        bb = model_backbone(graphdef, pad_rows=pad, last_layer_rows=True)
         full_h, full_kv = jax.jit(bb.forward_kv)(params, tokens)
         h = jax.jit(lambda p, t: bb.forward(p, t, rows=tgt))(params, tokens)
         h_kv, kv = jax.jit(lambda p, t: bb.forward_kv(p, t, rows=tgt))(params, tokens)
@@ -69,8 +69,8 @@ def test_backbone_rows_and_their_padding(model):
 def test_decoders_on_row_forwards_commit_the_same_tokens(model, cache):
     graphdef, params = model
     tokens = po_goal_query(3, seed=6)
-    rows_bb = model_backbone(graphdef)
-    assert rows_bb.takes_rows
+    rows_bb = model_backbone(graphdef, last_layer_rows=True)
+    assert rows_bb.takes_rows and not model_backbone(graphdef).takes_rows
     full_bb = dataclasses.replace(rows_bb, takes_rows=False)  # forward() of every row, then the target rows
     settings = DecodeSettings.preset("bl7").replace(cache=cache)
     out = [make_decoder(bb, PO_GOAL, SPACE, settings, num_bins=NUM_BINS)(params, tokens, jax.random.key(2))
