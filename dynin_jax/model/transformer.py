@@ -260,6 +260,15 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
     return x, jnp.stack(ks), jnp.stack(vs)
 
 
+def _check_cache(cfg: ModelConfig, cache: KVCache, batch: int, rows: str) -> None:
+    """A clear error unless cache k/v are [L, B, N, rows, H] for this model and batch."""
+    want = (cfg.n_layers, batch, cfg.n_heads)
+    if (cache.k.ndim != 5 or cache.k.shape[:3] != want or cache.k.shape[4] != cfg.head_dim
+            or cache.v.shape != cache.k.shape):
+        raise ValueError(f"KV cache k {cache.k.shape} / v {cache.v.shape} must be [L={want[0]}, "
+                         f"B={want[1]}, N={want[2]}, {rows}, H={cfg.head_dim}]")
+
+
 def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache | None,
                 attention_impl: str | None = None, layers: dict[str, jax.Array] | None = None,
                 scan_layers: bool | None = None, out_rows=None):
@@ -267,11 +276,7 @@ def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache
     cfg = model.cfg
     tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
     if context is not None:
-        want = (cfg.n_layers, tokens.shape[0], cfg.n_heads)
-        if (context.k.ndim != 5 or context.k.shape[:3] != want or context.k.shape[4] != cfg.head_dim
-                or context.v.shape != context.k.shape):
-            raise ValueError(f"KV cache k {context.k.shape} / v {context.v.shape} must be [L={want[0]}, "
-                             f"B={want[1]}, N={want[2]}, C, H={cfg.head_dim}]")
+        _check_cache(cfg, context, tokens.shape[0], "C")
     x = jnp.take(model.wte.embedding.get_value(), tokens, axis=0).astype(cfg.compute_dtype)
     x = constrain(x, ("batch", "length", "embed"))
     cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta)
@@ -360,11 +365,7 @@ def forward_into_cache(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Ar
         positions = jnp.broadcast_to(positions, tokens.shape)
     tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
     b, t = tokens.shape
-    want = (cfg.n_layers, b, cfg.n_heads)
-    if (cache.k.ndim != 5 or cache.k.shape[:3] != want or cache.k.shape[4] != cfg.head_dim
-            or cache.v.shape != cache.k.shape):
-        raise ValueError(f"KV cache k {cache.k.shape} / v {cache.v.shape} must be [L={want[0]}, "
-                         f"B={want[1]}, N={want[2]}, S, H={cfg.head_dim}]")
+    _check_cache(cfg, cache, b, "S")
     rows = np.asarray(rows)
     if rows.ndim != 1 or not 0 < rows.size <= t or rows.min() < 0 or rows.max() >= cache.length:
         raise ValueError(f"rows must be 1-D with 1..{t} cache rows in [0, {cache.length}), got shape {rows.shape}")
