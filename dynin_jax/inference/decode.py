@@ -554,16 +554,17 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
             st, loop_cache, buf = carry
             if not use_cache:
                 hidden_t = full_hidden(params, st[1])
-            elif not settings.refresh_blocks:
-                hidden_t, c = cached_hidden(params, st[1], loop_cache if in_place else cache)
-                loop_cache = c if in_place else loop_cache
-            else:
+            elif settings.refresh_blocks:
                 cur, cache_block = loop_cache
                 block = _action_block_of(plans, st[2])
                 hidden_t, cur = jax.lax.cond(
                     jnp.any(block != cache_block), lambda c: full_hidden_and_cache(params, st[1]),
                     lambda c: cached_hidden(params, st[1], c), cur)
                 loop_cache = (cur, block)
+            elif in_place:
+                hidden_t, loop_cache = cached_hidden(params, st[1], loop_cache)
+            else:
+                hidden_t, _ = cached_hidden(params, st[1], cache)
             new_st, rec = commit_step(params, st, hidden_t, cparams)
             return new_st, loop_cache, write_trace(buf, rec, st[0])
 

@@ -33,14 +33,12 @@ def dot_product_attention(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Arra
             key_value_seq_lengths=lengths, implementation="cudnn")
     if impl != "xla":
         raise ValueError(f"attention impl={impl!r} must be 'xla' or 'cudnn'")
-    if valid_mask_bl is None:
-        return jax.nn.dot_product_attention(q_btnh, k_bsnh, v_bsnh, scale=scale, implementation="xla")
-    valid = valid_mask_bl.astype(bool)
     # A key mask [B,1,1,S] plus zeroed pad query rows equals the upstream outer-product mask
     # m[:, None] & m[None, :] on every valid row, without materialising [B, 1, T, S].
-    out = jax.nn.dot_product_attention(q_btnh, k_bsnh, v_bsnh, scale=scale,
-                                       mask=valid[:, None, None, :], implementation="xla")
-    return jnp.where(valid[:, :, None, None], out, jnp.zeros((), out.dtype))
+    out = attention_over_keys(q_btnh, k_bsnh, v_bsnh, valid_mask_bl, "xla")
+    if valid_mask_bl is None:
+        return out
+    return jnp.where(valid_mask_bl.astype(bool)[:, :, None, None], out, jnp.zeros((), out.dtype))
 
 
 def attention_over_keys(q_brnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Array, key_valid_bs: jax.Array | None,

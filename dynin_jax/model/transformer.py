@@ -269,14 +269,18 @@ def _check_cache(cfg: ModelConfig, cache: KVCache, batch: int, rows: str) -> Non
                          f"B={want[1]}, N={want[2]}, {rows}, H={cfg.head_dim}]")
 
 
-def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache | None,
-                attention_impl: str | None = None, layers: dict[str, jax.Array] | None = None,
-                scan_layers: bool | None = None, out_rows=None):
+def _inference_inputs(graphdef, params, tokens, attn_mask, positions, attention_impl, layers):
+    """The shared start of the inference forwards: checked inputs (positions int[T] broadcast over the
+    batch), embeddings, RoPE tables, the attention kernel and the stacked layer arrays
+    -> (model, tokens, attn_mask, x [B, T, D], cos, sin, impl, layers)."""
     model = nnx.merge(graphdef, params)
     cfg = model.cfg
+    tokens = jnp.asarray(tokens)
+    if positions is not None:
+        positions = jnp.asarray(positions)
+        if positions.ndim == 1 and tokens.ndim == 2:
+            positions = jnp.broadcast_to(positions, tokens.shape)
     tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
-    if context is not None:
-        _check_cache(cfg, context, tokens.shape[0], "C")
     x = jnp.take(model.wte.embedding.get_value(), tokens, axis=0).astype(cfg.compute_dtype)
     x = constrain(x, ("batch", "length", "embed"))
     cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta)
@@ -284,6 +288,17 @@ def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache
     if impl not in ("xla", "cudnn"):
         raise ValueError(f"attention_impl={impl!r} must be 'xla' or 'cudnn'")
     blocks = model.blocks.arrays() if layers is None else layers
+    return model, tokens, attn_mask, x, cos, sin, impl, blocks
+
+
+def _forward_kv(graphdef, params, tokens, attn_mask, positions, context: KVCache | None,
+                attention_impl: str | None = None, layers: dict[str, jax.Array] | None = None,
+                scan_layers: bool | None = None, out_rows=None):
+    model, tokens, attn_mask, x, cos, sin, impl, blocks = _inference_inputs(
+        graphdef, params, tokens, attn_mask, positions, attention_impl, layers)
+    cfg = model.cfg
+    if context is not None:
+        _check_cache(cfg, context, tokens.shape[0], "C")
     if out_rows is not None:
         out_rows = np.asarray(out_rows)
         if out_rows.ndim != 1 or out_rows.size == 0 or out_rows.min() < 0 or out_rows.max() >= tokens.shape[1]:
@@ -324,10 +339,6 @@ def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.
     layers: as in `forward_with_kv`. scan_layers: overrides ModelConfig.scan_layers for this call
     (a Python loop over layers: the cached decode step ran 3 % faster that way on an H100).
     """
-    tokens = jnp.asarray(tokens)
-    positions = jnp.asarray(positions)
-    if positions.ndim == 1 and tokens.ndim == 2:
-        positions = jnp.broadcast_to(positions, tokens.shape)
     return _forward_kv(graphdef, params, tokens, attn_mask, positions, context, attention_impl, layers=layers,
                        scan_layers=scan_layers)
 
@@ -357,25 +368,15 @@ def forward_into_cache(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Ar
     `forward_with_context`'s over the same context. Carried through a loop, the cache is updated in
     place, and the cached step reads each layer's keys once, in one GEMM (or cuDNN kernel) instead of two.
     """
-    model = nnx.merge(graphdef, params)
+    model, tokens, attn_mask, x, cos, sin, impl, blocks = _inference_inputs(
+        graphdef, params, tokens, attn_mask, positions, attention_impl, layers)
     cfg = model.cfg
-    tokens = jnp.asarray(tokens)
-    positions = jnp.asarray(positions)
-    if positions.ndim == 1 and tokens.ndim == 2:
-        positions = jnp.broadcast_to(positions, tokens.shape)
-    tokens, attn_mask, positions = _check_inputs(cfg, tokens, attn_mask, positions)
     b, t = tokens.shape
     _check_cache(cfg, cache, b, "S")
     rows = np.asarray(rows)
     if rows.ndim != 1 or not 0 < rows.size <= t or rows.min() < 0 or rows.max() >= cache.length:
         raise ValueError(f"rows must be 1-D with 1..{t} cache rows in [0, {cache.length}), got shape {rows.shape}")
-    impl = attention_impl or cfg.attention_impl
-    if impl not in ("xla", "cudnn"):
-        raise ValueError(f"attention_impl={impl!r} must be 'xla' or 'cudnn'")
     key_valid = None if cache.valid is None else cache.valid.at[:, rows].set(True)
-    x = jnp.take(model.wte.embedding.get_value(), tokens, axis=0).astype(cfg.compute_dtype)
-    cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta)
-    blocks = model.blocks.arrays() if layers is None else layers
     layer_fn = functools.partial(layer_forward_into_cache, runs=row_runs(rows), key_valid_bs=key_valid,
                                  n_heads=cfg.n_heads, head_dim=cfg.head_dim, eps=cfg.rms_eps, attention_impl=impl)
     k_all, v_all = cache.k, cache.v
