@@ -35,7 +35,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from benchmarks.profile_summary import summarize, trace_calls  # noqa: E402
 from dynin_jax import model as model_lib  # noqa: E402
-from dynin_jax.inference.decode import CACHED_ATTENTION, DECODE_COMPILER_OPTIONS  # noqa: E402
+from dynin_jax.inference.decode import (CACHED_ATTENTION, DECODE_COMPILER_OPTIONS,  # noqa: E402
+                                       cached_step_attention)
 from dynin_jax.inference import (DecodeSettings, SpanSchedule, build_query, fused_decode_params,  # noqa: E402
                                  make_decoder, model_backbone, single_layout)
 from dynin_jax.inference.layouts import instruction_span  # noqa: E402
@@ -118,6 +119,8 @@ def latency_run(args) -> None:
          triton_gemm=args.triton_gemm, cached_attention=args.cached_attention, last_layer=args.last_layer,
          xla_flags=os.environ.get("XLA_FLAGS", ""),
          context_attention=args.context_attention,
+         context_attention_resolved=cached_step_attention(args.context_attention, cfg.head_dim,
+                                                          args.cached_attention == "in_place"),
          seq_len=layout.length, context=layout.length - args.chunk, chunk=args.chunk, batch=args.batch,
          params=cfg.num_params(), jax=jax.__version__)
 
@@ -256,6 +259,20 @@ def agreement_run(args) -> None:
              token_agreement=agree["token_acc"], action_mae=agree["action_mae"])
 
 
+def _context_attention(text: str) -> str:
+    """--context-attention: 'xla', 'cudnn', 'pallas' or 'pallas:<blocks>' (checked here, not at compile time)."""
+    if text in ("auto", "xla", "cudnn", "pallas"):
+        return text
+    if text.startswith("pallas:"):
+        from dynin_jax.model.cache_attention import CacheAttentionBlocks
+        try:
+            CacheAttentionBlocks.parse(text[7:])
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r}: expected auto, xla, cudnn, pallas or pallas:<blocks>")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="tiny", choices=list(model_lib.PRESETS))
@@ -290,8 +307,10 @@ def main(argv=None):
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="also trace 2 calls of every timed decode program into DIR/<label> and print a "
                         "kernel-time summary (kind=profile)")
-    p.add_argument("--context-attention", default="xla", choices=["xla", "cudnn"],
-                   help="attention of the cached steps (35 queries x context keys)")
+    p.add_argument("--context-attention", default="auto", type=_context_attention,
+                   help="attention of the cached steps (35 queries x context keys): auto (Policy's default: "
+                        "decode.cached_step_attention), xla, cudnn, or (in place only) pallas[:block_k x splits "
+                        "x warps x stages], e.g. pallas:64x2x4x2")
     p.add_argument("--cached-attention", default="in_place", choices=list(CACHED_ATTENTION),
                    help="two_part: cached steps attend to the read-only context cache and their own keys; "
                         "in_place: they write their K/V into the cache and attend over it at once")

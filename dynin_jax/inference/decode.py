@@ -40,6 +40,7 @@ from typing import Any, Callable, NamedTuple, Protocol
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
 from dynin_jax import model as model_lib
 from dynin_jax.inference import schedules
@@ -201,12 +202,29 @@ def _row_padding(length: int, multiple: int) -> int:
     return (-length) % multiple if multiple > 1 else 0
 
 
-def model_backbone(graphdef, *, context_attention_impl: str | None = None,
+# The cached steps' attention on a GPU (in-place cache): one Pallas kernel per layer, 64-row key blocks, 8 key
+# splits per head (8b, H100: 6.69 -> 6.25 ms per step; H200: 5.35 -> 4.85 ms; benchmarks/RESULTS.md).
+GPU_CACHE_KERNEL = "pallas:64x8"
+
+
+def cached_step_attention(impl: str | None, head_dim: int, in_place: bool, backend: str | None = None) -> str | None:
+    """Resolve model_backbone's context_attention_impl. "auto": the Pallas cache kernel for in-place cached
+    steps on a GPU (head_dim a power of two >= 16), else XLA's softmax (it beat cuDNN for a few query rows
+    over a long cache; off the GPU the kernel would only be interpreted). Other values pass through."""
+    if impl != "auto":
+        return impl
+    backend = backend or jax.default_backend()
+    pow2 = head_dim >= 16 and not head_dim & (head_dim - 1)
+    return GPU_CACHE_KERNEL if backend == "gpu" and in_place and pow2 else "xla"
+
+
+def model_backbone(graphdef, *, context_attention_impl: str | None = "auto",
                    fused_projections: bool = False, pad_rows: int = 8,
                    unroll_cached_layers: bool = True, cached_attention: str = "in_place",
                    last_layer_rows: bool = False) -> Backbone:
     """The transformer of `dynin_jax.model` as a Backbone. context_attention_impl: attention kernel of
-    the cached steps (None = the ModelConfig's). fused_projections: the decoder's params argument is
+    the cached steps ("auto": `cached_step_attention`; None = the ModelConfig's; "xla", "cudnn", or for
+    in-place steps "pallas[:blocks]"). fused_projections: the decoder's params argument is
     `fused_decode_params(params)` (layer weights in 4 GEMMs per layer instead of 7; same function).
     pad_rows: every forward runs on a token count rounded up to this multiple, the extra rows masked
     out (pads are neither keys nor kept queries; results are those of the unpadded call). XLA pads
@@ -234,6 +252,10 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
 
         def state(p):
             return p
+
+    def step_impl(p, in_place):
+        head_dim = nnx.merge(graphdef, state(p)).cfg.head_dim  # at trace time
+        return cached_step_attention(context_attention_impl, head_dim, in_place)
 
     def padded(tokens):
         """tokens [B, T] -> (tokens [B, T + pad], valid bool[B, T + pad] or None, pad)."""
@@ -278,7 +300,7 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
             pos = jnp.asarray(pos)
             pos = jnp.concatenate([pos, jnp.broadcast_to(pos[..., -1:], pos.shape[:-1] + (pad,))], axis=-1)
         hidden = model_lib.forward_with_context(graphdef, state(p), tp, c, valid, positions=pos,
-                                                attention_impl=context_attention_impl,
+                                                attention_impl=step_impl(p, False),
                                                 scan_layers=False if unroll_cached_layers else None, **kw(p))[0]
         return hidden[:, :n]
 
@@ -288,7 +310,7 @@ def model_backbone(graphdef, *, context_attention_impl: str | None = None,
         pos = np.asarray(pos)
         pos_p = np.concatenate([pos, np.full(pad, pos[-1])]) if pad else pos
         hidden, c = model_lib.forward_into_cache(graphdef, state(p), tp, c, valid, positions=jnp.asarray(pos_p),
-                                                 rows=pos, attention_impl=context_attention_impl,
+                                                 rows=pos, attention_impl=step_impl(p, True),
                                                  scan_layers=False if unroll_cached_layers else None, **kw(p))
         return hidden[:, :n], c
 

@@ -109,11 +109,10 @@ class Policy:
             # of the weights is kept, in that layout. Already-fused params (another Policy's) pass through.
             if fused_projections and not is_fused_params(params):
                 params = jax.jit(fused_decode_params)(params)
-            # cached steps attend with XLA's softmax whatever the full forward's kernel (model_backbone's
-            # default: their K/V written into the cache in place, one softmax over it): for a few query rows
-            # over a long cache it beat cuDNN on an H100 (8b step 6.4 vs 7.4 ms, benchmarks/RESULTS.md)
-            backbone = model_backbone(graphdef, context_attention_impl="xla",
-                                      fused_projections=is_fused_params(params))
+            # cached steps (model_backbone's defaults: K/V written into the cache in place) attend with the
+            # Pallas cache kernel on a GPU and XLA's softmax elsewhere, whatever the full forward's kernel
+            # (`decode.cached_step_attention`; cuDNN was slower for a few query rows over a long cache)
+            backbone = model_backbone(graphdef, fused_projections=is_fused_params(params))
         self.params, self.graphdef, self.space, self.cfg = params, graphdef, space, train_cfg
         self.layout_cfg = train_cfg.layout
         self.num_bins = int(train_cfg.tokens.num_bins)

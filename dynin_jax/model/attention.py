@@ -127,18 +127,41 @@ def _two_part_attention(q, k_a, v_a, valid_a, k_b, v_b, valid_b, scale):
     return out.astype(q.dtype)
 
 
+def is_pallas(impl: str) -> bool:
+    """Whether an attention impl string names the Pallas cache kernel ("pallas" or "pallas:<blocks>")."""
+    return impl == "pallas" or impl.startswith("pallas:")
+
+
+def attention_over_layer_cache(q_btnh: jax.Array, k_all: jax.Array, v_all: jax.Array, index,
+                               key_valid_bs: jax.Array | None, impl: str = "xla") -> jax.Array:
+    """`attention_over_cache` over layer `index` (int or traced int32) of a whole cache [L, B, N, S, H].
+    The Pallas kernel reads the layer in place; the others take the layer's slice first."""
+    if is_pallas(impl):
+        from dynin_jax.model.cache_attention import CacheAttentionBlocks, cache_attention
+        blocks = CacheAttentionBlocks.parse(impl[7:]) if impl != "pallas" else CacheAttentionBlocks()
+        valid = None if key_valid_bs is None else key_valid_bs.astype(bool)
+        return cache_attention(q_btnh, k_all, v_all, valid, layer=index, blocks=blocks)
+    k_l = jax.lax.dynamic_index_in_dim(k_all, index, keepdims=False)
+    v_l = jax.lax.dynamic_index_in_dim(v_all, index, keepdims=False)
+    return attention_over_cache(q_btnh, k_l, v_l, key_valid_bs, impl)
+
+
 def attention_over_cache(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array, key_valid_bs: jax.Array | None,
                          impl: str = "xla") -> jax.Array:
     """T queries attend to the S rows of a cache in its own layout (non-causal, scale 1/sqrt(H)).
 
     q_btnh: [B, T, N, H]; k_bnsh, v_bnsh: [B, N, S, H] (KVCache layout, the queries' own keys already
     written into their rows); key_valid_bs: bool[B, S] or None. One softmax over all keys.
-    impl: "xla" (any mask) or "cudnn" (GPU flash attention reading the cache as stored, BNSH; the
-    valid keys must be a left-aligned prefix: they are passed as sequence lengths).
+    impl: "xla" (any mask), "cudnn" (GPU flash attention reading the cache as stored, BNSH; the
+    valid keys must be a left-aligned prefix: they are passed as sequence lengths), or "pallas" /
+    "pallas:<blocks>" (`cache_attention`: one Pallas kernel, any mask; blocks as
+    `CacheAttentionBlocks.parse`, e.g. "pallas:64x2").
     Returns [B, T, N, H] in the dtype of q.
     """
     scale = 1.0 / float(np.sqrt(q_btnh.shape[-1]))
     valid = None if key_valid_bs is None else key_valid_bs.astype(bool)
+    if is_pallas(impl):
+        return attention_over_layer_cache(q_btnh, k_bnsh[None], v_bnsh[None], 0, valid, impl)
     if impl == "cudnn":
         from jax._src.cudnn.fused_attention_stablehlo import MaskType
         from jax._src.cudnn.fused_attention_stablehlo import dot_product_attention as cudnn_attention
@@ -150,7 +173,7 @@ def attention_over_cache(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array
                               mask_type=MaskType.PADDING, qkv_layout="BNTH")
         return jnp.swapaxes(out, 1, 2)
     if impl != "xla":
-        raise ValueError(f"attention impl={impl!r} must be 'xla' or 'cudnn'")
+        raise ValueError(f"attention impl={impl!r} must be 'xla', 'cudnn' or 'pallas[:blocks]'")
     x = jnp.einsum("btnh,bnsh->bnts", q_btnh, k_bnsh.astype(q_btnh.dtype), preferred_element_type=jnp.float32) * scale
     if valid is not None:
         x = jnp.where(valid[:, None, None, :], x, -jnp.inf)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 
-from dynin_jax.model.attention import (attention_over_cache, attention_over_keys, attention_with_context,
+from dynin_jax.model.attention import (attention_over_keys, attention_over_layer_cache, attention_with_context,
                                       dot_product_attention)
 from dynin_jax.model.partitioning import constrain
 
@@ -155,9 +155,7 @@ def layer_forward_into_cache(x_btd: jax.Array, layer: dict[str, jax.Array], cos_
         start = (jnp.asarray(index, jnp.int32), zero, zero, jnp.int32(r0), zero)
         k_all = jax.lax.dynamic_update_slice(k_all, kt[None, :, :, t0:t0 + n], start)
         v_all = jax.lax.dynamic_update_slice(v_all, vt[None, :, :, t0:t0 + n], start)
-    k_l = jax.lax.dynamic_index_in_dim(k_all, index, keepdims=False)
-    v_l = jax.lax.dynamic_index_in_dim(v_all, index, keepdims=False)
-    ctx = attention_over_cache(q, k_l, v_l, key_valid_bs, attention_impl)
+    ctx = attention_over_layer_cache(q, k_all, v_all, index, key_valid_bs, attention_impl)
     if valid_bt is not None:
         ctx = jnp.where(valid_bt[:, :, None, None], ctx, jnp.zeros((), ctx.dtype))
     return attention_output_and_mlp(x_btd, ctx, layer, eps=eps), k_all, v_all

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from dynin_jax.model.attention import is_pallas
 from dynin_jax.model.config import ModelConfig
 from dynin_jax.model.kv_cache import KVCache
 from dynin_jax.model.layers import (FUSED_LAYER_PARAMS, LAYER_PARAMS, layer_forward, layer_forward_into_cache,
@@ -269,7 +270,7 @@ def _check_cache(cfg: ModelConfig, cache: KVCache, batch: int, rows: str) -> Non
                          f"B={want[1]}, N={want[2]}, {rows}, H={cfg.head_dim}]")
 
 
-def _inference_inputs(graphdef, params, tokens, attn_mask, positions, attention_impl, layers):
+def _inference_inputs(graphdef, params, tokens, attn_mask, positions, attention_impl, layers, cache_kernels=False):
     """The shared start of the inference forwards: checked inputs (positions int[T] broadcast over the
     batch), embeddings, RoPE tables, the attention kernel and the stacked layer arrays
     -> (model, tokens, attn_mask, x [B, T, D], cos, sin, impl, layers)."""
@@ -285,8 +286,9 @@ def _inference_inputs(graphdef, params, tokens, attn_mask, positions, attention_
     x = constrain(x, ("batch", "length", "embed"))
     cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta)
     impl = attention_impl or cfg.attention_impl
-    if impl not in ("xla", "cudnn"):
-        raise ValueError(f"attention_impl={impl!r} must be 'xla' or 'cudnn'")
+    if impl not in ("xla", "cudnn") and not (cache_kernels and is_pallas(impl)):
+        raise ValueError(f"attention_impl={impl!r} must be 'xla' or 'cudnn'"
+                         + (" or 'pallas[:blocks]'" if cache_kernels else ""))
     blocks = model.blocks.arrays() if layers is None else layers
     return model, tokens, attn_mask, x, cos, sin, impl, blocks
 
@@ -364,12 +366,13 @@ def forward_into_cache(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Ar
     of the first R tokens (the others, e.g. padding, are computed but not written). Every layer writes
     its K/V of those tokens into `cache` (whose other rows are the context; stale values there are
     overwritten first), then attends over the whole cache with one softmax; keys are `cache.valid`
-    plus `rows`. Returns (hidden [B, T, D] after ln_f, the updated KVCache); hidden equals
+    plus `rows`. attention_impl: as in `forward_with_context`, or "pallas[:blocks]" (one Pallas kernel
+    per layer, `model.cache_attention`). Returns (hidden [B, T, D] after ln_f, the updated KVCache); hidden equals
     `forward_with_context`'s over the same context. Carried through a loop, the cache is updated in
     place, and the cached step reads each layer's keys once, in one GEMM (or cuDNN kernel) instead of two.
     """
     model, tokens, attn_mask, x, cos, sin, impl, blocks = _inference_inputs(
-        graphdef, params, tokens, attn_mask, positions, attention_impl, layers)
+        graphdef, params, tokens, attn_mask, positions, attention_impl, layers, cache_kernels=True)
     cfg = model.cfg
     b, t = tokens.shape
     _check_cache(cfg, cache, b, "S")

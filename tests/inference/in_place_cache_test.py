@@ -12,6 +12,7 @@ import pytest
 
 from dynin_jax import model as model_lib
 from dynin_jax.inference import DecodeSettings, fused_decode_params, make_decoder, model_backbone
+from dynin_jax.inference.decode import GPU_CACHE_KERNEL, cached_step_attention
 from dynin_jax.model.transformer import row_runs
 
 from inference_fakes import NUM_BINS, PO_GOAL, SPACE, po_goal_query
@@ -29,9 +30,10 @@ def test_row_runs_split_rows_into_consecutive_runs():
     assert row_runs([7]) == ((0, 7, 1),)
 
 
-@pytest.mark.parametrize("scan", [True, False])
-@pytest.mark.parametrize("fused", [False, True])
-def test_in_place_step_equals_the_full_forward(model, scan, fused):
+@pytest.mark.parametrize("scan,fused,impl", [(True, False, "xla"), (True, True, "xla"), (False, False, "xla"),
+                                             (False, True, "xla"), (True, True, "pallas:16x2"),
+                                             (False, False, "pallas:32x1")])
+def test_in_place_step_equals_the_full_forward(model, scan, fused, impl):
     _, params = model
     graphdef = model_lib.init(dataclasses.replace(CFG, scan_layers=scan), jax.random.key(2))[0]
     kw = {}
@@ -47,7 +49,8 @@ def test_in_place_step_equals_the_full_forward(model, scan, fused):
     keep = jnp.asarray(rows)[None, None, None, :, None]
     cache = model_lib.KVCache(jnp.where(keep, kv.k, stale), jnp.where(keep, kv.v, -stale),
                               jnp.broadcast_to(jnp.asarray(rows), (2, rows.size)))
-    fn = jax.jit(lambda t, c: model_lib.forward_into_cache(graphdef, params, t, c, positions=act, rows=act, **kw))
+    fn = jax.jit(lambda t, c: model_lib.forward_into_cache(graphdef, params, t, c, positions=act, rows=act,
+                                                           attention_impl=impl, **kw))
     h, new = fn(tokens[:, act], cache)
     np.testing.assert_allclose(h, want_h[:, act], atol=2e-5)
     np.testing.assert_allclose(new.k, kv.k, atol=2e-5)  # written rows are the step's own K/V, others untouched
@@ -75,6 +78,18 @@ def test_in_place_decoder_commits_the_same_tokens(model, preset, refresh):
                                atol=1e-5)
 
 
+def test_pallas_cache_kernel_decodes_the_same_tokens(model):
+    graphdef, params = model
+    tokens = po_goal_query(2, seed=11)
+    settings = DecodeSettings.preset("bl7")
+    out = {impl: make_decoder(model_backbone(graphdef, context_attention_impl=impl), PO_GOAL, SPACE, settings,
+                              num_bins=NUM_BINS)(params, tokens, jax.random.key(5)) for impl in ("xla", "pallas:16x2")}
+    np.testing.assert_array_equal(out["pallas:16x2"].tokens, out["xla"].tokens)
+    np.testing.assert_array_equal(out["pallas:16x2"].evals, out["xla"].evals)
+    np.testing.assert_allclose(out["pallas:16x2"].spans["action"].confidence, out["xla"].spans["action"].confidence,
+                               atol=1e-5)
+
+
 def test_bad_rows_and_modes_are_named(model):
     graphdef, params = model
     tokens = jnp.asarray(po_goal_query(1))
@@ -85,5 +100,19 @@ def test_bad_rows_and_modes_are_named(model):
     with pytest.raises(ValueError, match="KV cache k .* must be \\[L=4, B=1, N=4, S, H=32\\]"):
         model_lib.forward_into_cache(graphdef, params, tokens[:, act], kv._replace(k=kv.k[:1], v=kv.v[:1]),
                                      positions=act, rows=act)
+    with pytest.raises(ValueError, match="attention_impl='triton' must be 'xla' or 'cudnn' or 'pallas\\[:blocks\\]'"):
+        model_lib.forward_into_cache(graphdef, params, tokens[:, act], kv, positions=act, rows=act,
+                                     attention_impl="triton")
+    with pytest.raises(ValueError, match="attention_impl='pallas' must be 'xla' or 'cudnn'$"):
+        model_lib.forward_with_context(graphdef, params, tokens[:, act], kv, positions=act, attention_impl="pallas")
     with pytest.raises(ValueError, match="cached_attention='inplace' must be one of \\('two_part', 'in_place'\\)"):
         model_backbone(graphdef, cached_attention="inplace")
+
+
+def test_auto_picks_the_pallas_kernel_only_for_in_place_steps_on_a_gpu():
+    assert cached_step_attention("auto", 128, True, backend="gpu") == GPU_CACHE_KERNEL
+    assert cached_step_attention("auto", 128, False, backend="gpu") == "xla"  # two-part softmax: no kernel
+    assert cached_step_attention("auto", 96, True, backend="gpu") == "xla"  # the kernel needs a power of two
+    assert cached_step_attention("auto", 128, True, backend="cpu") == "xla"  # would only be interpreted
+    assert cached_step_attention("cudnn", 128, True, backend="gpu") == "cudnn"
+    assert cached_step_attention(None, 128, True, backend="gpu") is None
