@@ -1,10 +1,14 @@
 """Named rematerialisation policies (MaxText naming); the config holds only the name.
 
 The forward tags activations with `jax.ad_checkpoint.checkpoint_name`:
-`query_proj`, `key_proj`, `value_proj` (q/k/v projections, before RoPE), `context` (attention output,
-[B, T, N, H]), `out_proj` (attention output projection), `mlpwi_0` (gate, ff_proj), `mlpwi_1`
-(up_proj), `mlpwo` (ff_out). A policy decides which of them the backward pass keeps instead of
-recomputing; the layer input is always kept.
+`query_proj`, `key_proj`, `value_proj` (q/k/v projections, before RoPE; `qkv_proj` when they are fused),
+`context` (attention output, [B, T, N, H]), `out_proj` (attention output projection), `mlpwi_0` (gate,
+ff_proj), `mlpwi_1` (up_proj; `mlpwi` for both fused), `mlpwo` (ff_out). A policy decides which of them
+the backward pass keeps instead of recomputing; the layer input is always kept.
+
+`minimal_with_attention` also keeps what cuDNN's flash attention returns for its backward (the output
+and the softmax statistics), so the backward does not run the attention forward a second time; naming
+the attention output (`minimal_with_context`) cannot do that, the statistics are not named.
 """
 
 from __future__ import annotations
@@ -15,10 +19,19 @@ import jax
 
 _cp = jax.checkpoint_policies
 
-QKV_NAMES = ("query_proj", "key_proj", "value_proj")
+QKV_NAMES = ("query_proj", "key_proj", "value_proj", "qkv_proj")
 PROJ_NAMES = QKV_NAMES + ("out_proj",)
-MLP_NAMES = ("mlpwi_0", "mlpwi_1", "mlpwo")
+MLP_NAMES = ("mlpwi_0", "mlpwi_1", "mlpwi", "mlpwo")
 CONTEXT_NAME = "context"
+# Primitives of jax's cuDNN flash attention forward (jax._src.cudnn.fused_attention_stablehlo): the
+# wrapper is what a traced jaxpr holds; its outputs are the attention output and the softmax statistics.
+ATTENTION_KERNEL_PRIMITIVES = ("dot_product_attention_fwd_wrapper", "dot_product_attention_fwd")
+
+
+def attention_kernel_outputs(prim, *_, **__) -> bool:
+    """Checkpoint policy: save the outputs of the cuDNN flash attention forward."""
+    return prim.name in ATTENTION_KERNEL_PRIMITIVES
+
 
 # "none" -> no jax.checkpoint at all (every intermediate saved); every other entry wraps each layer.
 REMAT_POLICIES = {
@@ -28,6 +41,8 @@ REMAT_POLICIES = {
     "save_dots": _cp.dots_saveable,
     "minimal": _cp.save_only_these_names(*PROJ_NAMES, *MLP_NAMES),
     "minimal_with_context": _cp.save_only_these_names(*PROJ_NAMES, *MLP_NAMES, CONTEXT_NAME),
+    "minimal_with_attention": _cp.save_from_both_policies(_cp.save_only_these_names(*PROJ_NAMES, *MLP_NAMES),
+                                                          attention_kernel_outputs),
 }
 
 

@@ -113,7 +113,8 @@ def _loss_fn(graphdef, params, tokens, valid, targets):
     return jnp.sum(nll * valid) / jnp.sum(valid)
 
 
-@pytest.mark.parametrize("policy,scan", [("full", True), ("minimal_with_context", False)])
+@pytest.mark.parametrize("policy,scan", [("full", True), ("minimal_with_context", False),
+                                         ("minimal_with_attention", False)])
 def test_remat_same_loss_and_grads(model, batch, policy, scan):
     graphdef, params = model
     tokens, valid = batch
