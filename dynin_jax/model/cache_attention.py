@@ -21,32 +21,20 @@ import numpy as np
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
+from dynin_jax.model.skinny_matmul import Tiling, triton_params
+
 _NEG = -1e30  # finite "minus infinity": masked logits, and the running max before any valid key
 
 
 @dataclass(frozen=True)
-class CacheAttentionBlocks:
-    """Tiling of `cache_attention`: key rows per block, key splits per head, Triton warps and stages."""
+class CacheAttentionBlocks(Tiling):
+    """Tiling of `cache_attention`: key rows per block, key splits per head, Triton warps and stages.
+    `CacheAttentionBlocks.parse('64x8x4x2')`; trailing fields optional."""
 
     block_k: int = 64
     splits: int = 1
     num_warps: int = 4
     num_stages: int = 2
-
-    @classmethod
-    def parse(cls, text: str) -> "CacheAttentionBlocks":
-        """'64x2x4x2' -> block_k, splits, num_warps, num_stages (trailing fields optional)."""
-        try:
-            vals = [int(v) for v in text.lower().split("x")]
-        except ValueError:
-            vals = []
-        if not 1 <= len(vals) <= 4 or min(vals) < 1:
-            raise ValueError(f"cache attention blocks {text!r}: expected 'block_k [x splits x warps x stages]' "
-                             "of positive integers, e.g. '64x2x4x2'")
-        return cls(*vals)
-
-    def tag(self) -> str:
-        return f"{self.block_k}x{self.splits}x{self.num_warps}x{self.num_stages}"
 
 
 def _pow2_at_least(n: int, floor: int = 16) -> int:
@@ -91,12 +79,6 @@ def _kernel(layer_ref, q_ref, k_ref, v_ref, valid_ref, *out_refs, n_heads: int, 
         l_ref[sp, bn] = l
 
 
-def _compiler_params(blocks: CacheAttentionBlocks):
-    cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams", None)
-    return None if cls is None else cls(num_warps=blocks.num_warps, num_stages=blocks.num_stages)
-
-
-@functools.partial(jax.jit, static_argnames=("blocks", "interpret"))
 def cache_attention(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array, key_valid_bs: jax.Array | None = None,
                     layer=None, blocks: CacheAttentionBlocks = CacheAttentionBlocks(),
                     interpret: bool | None = None) -> jax.Array:
@@ -104,8 +86,8 @@ def cache_attention(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array, key
     `attention.attention_over_cache(..., impl="xla")`.
 
     q_btnh: [B, T, N, H]; k_bnsh, v_bnsh: [B, N, S, H] (the KVCache layout, read as stored), or the
-    whole cache [L, B, N, S, H] with `layer` (int or traced int32) naming the layer to read: the kernel
-    indexes it itself, so no layer slice is copied out of the cache.
+    whole cache [L, B, N, S, H] with `layer` (int, or traced int32 in [0, L)) naming the layer to read:
+    the kernel indexes it itself, so no layer slice is copied out of the cache.
     key_valid_bs: bool[B, S] or None (all real). A query with no real key gets 0.
     H must be a power of two >= 16; block_k a power of two >= 16. `interpret=None` interprets
     everywhere except on a GPU. Returns [B, T, N, H] in q's dtype.
@@ -119,6 +101,8 @@ def cache_attention(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array, key
         raise ValueError(f"cache_attention: {shapes} must be [B={b}, N={n}, S, H={h}], or [L, B, N, S, H] "
                          f"with a layer index, for queries {q_btnh.shape}")
     n_layers, s = k_bnsh.shape[0], k_bnsh.shape[3]
+    if isinstance(layer, (int, np.integer)) and not 0 <= layer < n_layers:  # a traced index is the caller's to bound
+        raise ValueError(f"cache_attention: layer={layer} is outside the cache's {n_layers} layers")
     if key_valid_bs is not None and key_valid_bs.shape != (b, s):
         raise ValueError(f"cache_attention: key_valid {key_valid_bs.shape} must be [B={b}, S={s}]")
     bl = blocks
@@ -127,25 +111,35 @@ def cache_attention(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array, key
             raise ValueError(f"cache_attention: {name}={v} must be a power of two >= 16")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
+    return _cache_attention(q_btnh, k_bnsh, v_bnsh, key_valid_bs, jnp.reshape(jnp.asarray(layer, jnp.int32), (1,)),
+                            blocks=bl, interpret=interpret)
+
+
+@functools.partial(jax.jit, static_argnames=("blocks", "interpret"))
+def _cache_attention(q_btnh, k_lbnsh, v_lbnsh, key_valid_bs, layer, *, blocks: CacheAttentionBlocks,
+                     interpret: bool):
+    """cache_attention after its checks: k, v [L, B, N, S, H]; layer int32[1]."""
+    b, t, n, h = q_btnh.shape
+    n_layers, s = k_lbnsh.shape[0], k_lbnsh.shape[3]
+    bl = blocks
     tp = _pow2_at_least(t)
     split_len = -(-s // (bl.splits * bl.block_k)) * bl.block_k  # a whole number of blocks per split
-    q = jnp.swapaxes(q_btnh, 1, 2).reshape(b * n, t, h).astype(k_bnsh.dtype)
+    q = jnp.swapaxes(q_btnh, 1, 2).reshape(b * n, t, h).astype(k_lbnsh.dtype)
     q = jnp.pad(q, ((0, 0), (0, tp - t), (0, 0)))
     valid = (jnp.ones((b, s), jnp.int32) if key_valid_bs is None else key_valid_bs.astype(jnp.int32))
     kernel = functools.partial(_kernel, n_heads=n, n_rows=b * n, s_len=s, split_len=split_len,
                                block_k=bl.block_k, scale=1.0 / float(np.sqrt(h)))
-    layer = jnp.reshape(jnp.asarray(layer, jnp.int32), (1,))
     if bl.splits == 1:
         out_shape = jax.ShapeDtypeStruct((b * n, tp, h), q_btnh.dtype)
     else:
         out_shape = (jax.ShapeDtypeStruct((bl.splits, b * n, tp, h), jnp.float32),
                      jax.ShapeDtypeStruct((bl.splits, b * n, tp), jnp.float32),
                      jax.ShapeDtypeStruct((bl.splits, b * n, tp), jnp.float32))
-    params = None if interpret else _compiler_params(bl)
+    params = None if interpret else triton_params(bl.num_warps, bl.num_stages)
     extra = {} if params is None else {"compiler_params": params}
     out = pl.pallas_call(kernel, out_shape=out_shape, grid=(b * n, bl.splits), interpret=interpret,
                          name="cache_attention", **extra)(
-        layer, q, k_bnsh.reshape(n_layers * b * n, s, h), v_bnsh.reshape(n_layers * b * n, s, h), valid)
+        layer, q, k_lbnsh.reshape(n_layers * b * n, s, h), v_lbnsh.reshape(n_layers * b * n, s, h), valid)
     if bl.splits > 1:
         o, m, l = out
         w = jnp.exp(m - jnp.max(m, axis=0, keepdims=True))

@@ -12,6 +12,7 @@ is exact but slow.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -20,30 +21,36 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 
+class Tiling:
+    """Mixin of the Pallas tilings: 'AxBx...' text <-> the dataclass's int fields (trailing ones optional)."""
+
+    @classmethod
+    def parse(cls, text: str):
+        names = [f.name for f in dataclasses.fields(cls)]
+        try:
+            vals = [int(v) for v in text.lower().split("x")]
+        except ValueError:
+            vals = []
+        if not 1 <= len(vals) <= len(names) or min(vals) < 1:
+            example = "x".join(str(getattr(cls(), n)) for n in names)
+            raise ValueError(f"{cls.__name__} {text!r}: expected '{' x '.join(names[:1])} [x {' x '.join(names[1:])}]' "
+                             f"of positive integers, e.g. '{example}'")
+        return cls(*vals)
+
+    def tag(self) -> str:
+        return "x".join(str(getattr(self, f.name)) for f in dataclasses.fields(self))
+
+
 @dataclass(frozen=True)
-class SkinnyBlocks:
-    """Tiling of `skinny_matmul`: output columns per program, K rows per step, K splits, Triton warps/stages."""
+class SkinnyBlocks(Tiling):
+    """Tiling of `skinny_matmul`: output columns per program, K rows per step, K splits, Triton warps/stages.
+    `SkinnyBlocks.parse('32x256x1x4x3')`; trailing fields optional."""
 
     block_n: int = 32
     block_k: int = 256
     split_k: int = 1
     num_warps: int = 4
     num_stages: int = 3
-
-    @classmethod
-    def parse(cls, text: str) -> "SkinnyBlocks":
-        """'32x256x1x4x3' -> block_n, block_k, split_k, num_warps, num_stages (trailing fields optional)."""
-        try:
-            vals = [int(v) for v in text.lower().split("x")]
-        except ValueError:
-            vals = []
-        if not 1 <= len(vals) <= 5 or min(vals) < 1:
-            raise ValueError(f"skinny blocks {text!r}: expected 'block_n x block_k [x split_k x warps x stages]' "
-                             "of positive integers, e.g. '32x256x1x4x3'")
-        return cls(*vals)
-
-    def tag(self) -> str:
-        return f"{self.block_n}x{self.block_k}x{self.split_k}x{self.num_warps}x{self.num_stages}"
 
 
 def _padded_rows(m: int) -> int:
@@ -60,13 +67,14 @@ def _kernel(x_ref, w_ref, o_ref, *, block_k: int, steps: int):
     o_ref[...] = acc.astype(o_ref.dtype)
 
 
-def _compiler_params(blocks: SkinnyBlocks):
+def triton_params(num_warps: int, num_stages: int):
+    """Pallas-Triton compiler parameters (the class is named differently across jax versions)."""
     try:
         from jax.experimental.pallas import triton as plgpu
     except ImportError:  # pragma: no cover - every supported jax has it
         return None
     cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams", None)
-    return None if cls is None else cls(num_warps=blocks.num_warps, num_stages=blocks.num_stages)
+    return None if cls is None else cls(num_warps=num_warps, num_stages=num_stages)
 
 
 @functools.partial(jax.jit, static_argnames=("blocks", "interpret"))
@@ -97,7 +105,7 @@ def skinny_matmul(x: jax.Array, w: jax.Array, blocks: SkinnyBlocks = SkinnyBlock
     x2 = jnp.pad(x.reshape(m, k), ((0, mp - m), (0, 0))).astype(w.dtype)
     ks = k // b.split_k
     out_dtype = x.dtype if b.split_k == 1 else jnp.float32
-    params = None if interpret else _compiler_params(b)
+    params = None if interpret else triton_params(b.num_warps, b.num_stages)
     extra = {} if params is None else {"compiler_params": params}
     part = pl.pallas_call(
         functools.partial(_kernel, block_k=b.block_k, steps=ks // b.block_k),

@@ -80,6 +80,8 @@ def test_bad_shapes_and_tilings_are_named():
         cache_attention(q, k, v, jnp.ones((1, 39), bool))
     with pytest.raises(ValueError, match="block_k=24 must be a power of two >= 16"):
         cache_attention(q, k, v, blocks=CacheAttentionBlocks(24))
+    with pytest.raises(ValueError, match="layer=2 is outside the cache's 2 layers"):
+        cache_attention(q, jnp.zeros((2, 1, 2, 40, 16)), jnp.zeros((2, 1, 2, 40, 16)), layer=2)
     with pytest.raises(ValueError, match="H=24 must be a power of two >= 16"):
         cache_attention(jnp.zeros((1, 4, 2, 24)), jnp.zeros((1, 2, 40, 24)), jnp.zeros((1, 2, 40, 24)))
 

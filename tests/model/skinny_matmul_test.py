@@ -46,5 +46,5 @@ def test_parse_round_trips_and_rejects():
     b = SkinnyBlocks.parse("64x128x2")
     assert b == SkinnyBlocks(64, 128, 2, 4, 3) and SkinnyBlocks.parse(b.tag()) == b
     for bad in ("", "64xx2", "0x128", "1x2x3x4x5x6", "a"):
-        with pytest.raises(ValueError, match="expected 'block_n x block_k"):
+        with pytest.raises(ValueError, match=r"expected 'block_n \[x block_k"):
             SkinnyBlocks.parse(bad)
