@@ -51,7 +51,7 @@ def main():
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--dtype", default="bfloat16")
     p.add_argument("--attention", default="cudnn" if jax.default_backend() == "gpu" else "xla")
-    p.add_argument("--remat", default="minimal")
+    p.add_argument("--remat", default="minimal_with_attention")
     p.add_argument("--layers", default="scan", choices=["scan", "unrolled"],
                    help="scan over the stacked layer weights (default) or a Python loop over them (static "
                         "slices: no per-layer dynamic weight slices for the GEMM fusions to copy)")

@@ -30,7 +30,8 @@ def get_config(arg: str = ""):
     c = ml_collections.ConfigDict()
 
     c.model = dict(preset=args.get("preset", "8b"), dtype="bfloat16", param_dtype="float32",
-                   attention_impl="cudnn", scan_layers=True, remat_policy="minimal", overrides={})
+                   attention_impl="cudnn", scan_layers=True, remat_policy="minimal_with_attention",
+                   overrides={})
     c.tokens = dict(space="dynin_omni", num_bins=256)
     # 256 px MAGViT-v2 images -> 256 tokens; chunk H=5 x d_a=7 = 35 action tokens.
     c.layout = dict(image_tokens=256, instruction_len=64, action_len=35, tu_frames=4,
