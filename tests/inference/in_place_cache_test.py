@@ -62,32 +62,29 @@ def test_in_place_step_equals_the_full_forward(model, scan, fused, impl):
     np.testing.assert_allclose(h, two_part, atol=2e-5)
 
 
+def _decode_alike(graphdef, params, tokens, settings, key, backbone_a: dict, backbone_b: dict):
+    """Decode the same query with two model_backbone settings; both must commit the same tokens."""
+    a, b = (make_decoder(model_backbone(graphdef, **kw), PO_GOAL, SPACE, settings, num_bins=NUM_BINS)(
+        params, tokens, key) for kw in (backbone_a, backbone_b))
+    np.testing.assert_array_equal(b.tokens, a.tokens)
+    np.testing.assert_array_equal(b.evals, a.evals)
+    np.testing.assert_allclose(b.spans["action"].confidence, a.spans["action"].confidence, atol=1e-5)
+
+
 @pytest.mark.parametrize("preset,refresh", [("bl7", False), ("base", False), ("bl7", True)])
 def test_in_place_decoder_commits_the_same_tokens(model, preset, refresh):
     graphdef, params = model
-    tokens = po_goal_query(3, seed=8)
-    settings = DecodeSettings.preset(preset).replace(refresh_blocks=refresh)
-    out = {}
     for mode in ("two_part", "in_place"):
-        bb = model_backbone(graphdef, cached_attention=mode)
-        assert (bb.forward_into_cache is not None) == (mode == "in_place")
-        out[mode] = make_decoder(bb, PO_GOAL, SPACE, settings, num_bins=NUM_BINS)(params, tokens, jax.random.key(4))
-    np.testing.assert_array_equal(out["in_place"].tokens, out["two_part"].tokens)
-    np.testing.assert_array_equal(out["in_place"].evals, out["two_part"].evals)
-    np.testing.assert_allclose(out["in_place"].spans["action"].confidence, out["two_part"].spans["action"].confidence,
-                               atol=1e-5)
+        assert (model_backbone(graphdef, cached_attention=mode).forward_into_cache is not None) == (mode == "in_place")
+    settings = DecodeSettings.preset(preset).replace(refresh_blocks=refresh)
+    _decode_alike(graphdef, params, po_goal_query(3, seed=8), settings, jax.random.key(4),
+                  {"cached_attention": "two_part"}, {"cached_attention": "in_place"})
 
 
 def test_pallas_cache_kernel_decodes_the_same_tokens(model):
     graphdef, params = model
-    tokens = po_goal_query(2, seed=11)
-    settings = DecodeSettings.preset("bl7")
-    out = {impl: make_decoder(model_backbone(graphdef, context_attention_impl=impl), PO_GOAL, SPACE, settings,
-                              num_bins=NUM_BINS)(params, tokens, jax.random.key(5)) for impl in ("xla", "pallas:16x2")}
-    np.testing.assert_array_equal(out["pallas:16x2"].tokens, out["xla"].tokens)
-    np.testing.assert_array_equal(out["pallas:16x2"].evals, out["xla"].evals)
-    np.testing.assert_allclose(out["pallas:16x2"].spans["action"].confidence, out["xla"].spans["action"].confidence,
-                               atol=1e-5)
+    _decode_alike(graphdef, params, po_goal_query(2, seed=11), DecodeSettings.preset("bl7"), jax.random.key(5),
+                  {"context_attention_impl": "xla"}, {"context_attention_impl": "pallas:16x2"})
 
 
 def test_bad_rows_and_modes_are_named(model):
