@@ -260,7 +260,7 @@ def agreement_run(args) -> None:
 
 
 def _context_attention(text: str) -> str:
-    """--context-attention: 'xla', 'cudnn', 'pallas' or 'pallas:<blocks>' (checked here, not at compile time)."""
+    """--context-attention: auto, xla, cudnn, pallas or pallas:<blocks> (checked when parsed, not at compile)."""
     if text in ("auto", "xla", "cudnn", "pallas"):
         return text
     if text.startswith("pallas:"):

@@ -113,3 +113,13 @@ def test_auto_picks_the_pallas_kernel_only_for_in_place_steps_on_a_gpu():
     assert cached_step_attention("auto", 128, True, backend="cpu") == "xla"  # would only be interpreted
     assert cached_step_attention("cudnn", 128, True, backend="gpu") == "cudnn"
     assert cached_step_attention(None, 128, True, backend="gpu") is None
+
+
+def test_benchmark_flag_checks_the_tiling_when_parsed():
+    import argparse
+    from benchmarks.decode_latency import _context_attention
+    assert [_context_attention(t) for t in ("auto", "xla", "pallas", "pallas:64x8")] == \
+        ["auto", "xla", "pallas", "pallas:64x8"]
+    for bad, msg in (("pallas:0x2", "expected 'block_k"), ("triton", "expected auto, xla, cudnn")):
+        with pytest.raises(argparse.ArgumentTypeError, match=msg):
+            _context_attention(bad)
