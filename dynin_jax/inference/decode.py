@@ -213,9 +213,9 @@ def cached_step_attention(impl: str | None, head_dim: int, in_place: bool, backe
     over a long cache; off the GPU the kernel would only be interpreted). Other values pass through."""
     if impl != "auto":
         return impl
+    from dynin_jax.model.cache_attention import fits_triton_dot
     backend = backend or jax.default_backend()
-    pow2 = head_dim >= 16 and not head_dim & (head_dim - 1)
-    return GPU_CACHE_KERNEL if backend == "gpu" and in_place and pow2 else "xla"
+    return GPU_CACHE_KERNEL if backend == "gpu" and in_place and fits_triton_dot(head_dim) else "xla"
 
 
 def model_backbone(graphdef, *, context_attention_impl: str | None = "auto",

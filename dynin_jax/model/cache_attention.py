@@ -21,7 +21,7 @@ import numpy as np
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from dynin_jax.model.skinny_matmul import Tiling, triton_params
+from dynin_jax.model.skinny_matmul import Tiling, triton_params, triton_rows
 
 _NEG = -1e30  # finite "minus infinity": masked logits, and the running max before any valid key
 
@@ -37,8 +37,9 @@ class CacheAttentionBlocks(Tiling):
     num_stages: int = 2
 
 
-def _pow2_at_least(n: int, floor: int = 16) -> int:
-    return max(floor, 1 << (n - 1).bit_length())
+def fits_triton_dot(n: int) -> bool:
+    """Whether n can be a side of the kernel's dots (head size, key block): a power of two >= 16."""
+    return n >= 16 and not n & (n - 1)
 
 
 def _kernel(layer_ref, q_ref, k_ref, v_ref, valid_ref, *out_refs, n_heads: int, n_rows: int, s_len: int,
@@ -107,7 +108,7 @@ def cache_attention(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array, key
         raise ValueError(f"cache_attention: key_valid {key_valid_bs.shape} must be [B={b}, S={s}]")
     bl = blocks
     for name, v in (("H", h), ("block_k", bl.block_k)):
-        if v < 16 or v & (v - 1):
+        if not fits_triton_dot(v):
             raise ValueError(f"cache_attention: {name}={v} must be a power of two >= 16")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
@@ -122,7 +123,7 @@ def _cache_attention(q_btnh, k_lbnsh, v_lbnsh, key_valid_bs, layer, *, blocks: C
     b, t, n, h = q_btnh.shape
     n_layers, s = k_lbnsh.shape[0], k_lbnsh.shape[3]
     bl = blocks
-    tp = _pow2_at_least(t)
+    tp = triton_rows(t)
     split_len = -(-s // (bl.splits * bl.block_k)) * bl.block_k  # a whole number of blocks per split
     q = jnp.swapaxes(q_btnh, 1, 2).reshape(b * n, t, h).astype(k_lbnsh.dtype)
     q = jnp.pad(q, ((0, 0), (0, tp - t), (0, 0)))

@@ -53,8 +53,8 @@ class SkinnyBlocks(Tiling):
     num_stages: int = 3
 
 
-def _padded_rows(m: int) -> int:
-    """Triton's dot needs >= 16 rows and power-of-two block sides."""
+def triton_rows(m: int) -> int:
+    """Rows to pad m to: Triton's dot needs >= 16 rows and power-of-two block sides."""
     return max(16, 1 << (m - 1).bit_length())
 
 
@@ -101,7 +101,7 @@ def skinny_matmul(x: jax.Array, w: jax.Array, blocks: SkinnyBlocks = SkinnyBlock
     m = 1
     for d in lead:
         m *= d
-    mp = _padded_rows(m)
+    mp = triton_rows(m)
     x2 = jnp.pad(x.reshape(m, k), ((0, mp - m), (0, 0))).astype(w.dtype)
     ks = k // b.split_k
     out_dtype = x.dtype if b.split_k == 1 else jnp.float32
