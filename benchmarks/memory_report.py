@@ -57,7 +57,7 @@ def child(args):
             total += int(np.prod(shard)) * x.dtype.itemsize
         return total
 
-    state_bytes = per_device_bytes(a_params) * 2 + per_device_bytes(a_opt)  # params + grad accumulator + Adam
+    state_bytes = per_device_bytes(a_params) * 2 + per_device_bytes(a_opt)  # params + gradient sum (donated to the grad fn) + Adam
     layouts = make_layouts(layout_for_seq(args.seq))
     settings = LossSettings(256, 0.2, 1e-3)
     batch_size = args.batch_per_device * mesh.shape["data"] * mesh.shape["fsdp"]
@@ -69,7 +69,7 @@ def child(args):
         fn = make_grad_fn(graphdef, layouts[obj], space, settings, mesh, sh.ACTIVATION_RULES, p_shard)
         lower_target = getattr(fn, "jitted", fn)
         with activation_sharding(mesh, sh.ACTIVATION_RULES):
-            comp = lower_target.lower(a_params, a_batch, jax.random.key(0), np.int32(0), np.int32(0),
+            comp = lower_target.lower(a_params, a_params, a_batch, jax.random.key(0), np.int32(0), np.int32(0),
                                       np.float32(1)).compile()
         m = comp.memory_analysis()
         rows.append((obj.value, m.temp_size_in_bytes, m.argument_size_in_bytes, m.output_size_in_bytes))

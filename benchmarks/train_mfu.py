@@ -32,7 +32,7 @@ from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, tar
 from dynin_jax.tokens import TokenSpace  # noqa: E402
 from dynin_jax.train.config import OptimSection  # noqa: E402
 from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer  # noqa: E402
-from dynin_jax.train.step import LossSettings, add_grads, make_apply_fn, make_grad_fn  # noqa: E402
+from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, zero_grads  # noqa: E402
 
 
 def timed(fn, iters: int) -> list[float]:
@@ -90,14 +90,19 @@ def main():
 
     wanted = args.objectives.split(",")
     w = np.float32(1.0)
+    zeros = zero_grads()
+    acc = [zeros(params)]  # the donated gradient sum, fed back call after call
+
+    def grad_call(obj, n=0, r=0, weight=w):
+        acc[0], metrics = grad_fns[obj](params, acc[0], batches[obj], key, np.int32(n), np.int32(r), weight)
+        return acc[0], metrics
     for obj in Objective:
         if obj.value not in wanted:
             continue
-        fn = grad_fns[obj]
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(params, batches[obj], key, np.int32(0), np.int32(0), w))
+        jax.block_until_ready(grad_call(obj))
         compile_s = time.perf_counter() - t0
-        times = timed(lambda: fn(params, batches[obj], key, np.int32(0), np.int32(0), w), args.iters)
+        times = timed(lambda: grad_call(obj), args.iters)
         t = statistics.median(times)
         L = layouts[obj].length
         emit({**common, "bench": "train_grad", "objective": obj.value, "seq": L, "step_ms": 1e3 * t,
@@ -106,7 +111,7 @@ def main():
               "compile_s": compile_s, "times_ms": [round(1e3 * x, 2) for x in times]})
         if args.profile:
             try:
-                path = trace_calls(lambda: fn(params, batches[obj], key, np.int32(0), np.int32(0), w),
+                path = trace_calls(lambda: grad_call(obj),
                                    os.path.join(args.profile, obj.value), calls=2)
                 emit({**common, "bench": "profile", "objective": obj.value, **summarize(path, calls=2)})
             except Exception as e:  # a profiler that cannot trace here must not cost the timings
@@ -117,15 +122,16 @@ def main():
         sched = ObjectiveSchedule({"po": 0.65, "wm": 0.20, "tu": 0.05, "gp": 0.10}, 4)
 
         def update(params, opt_state, n):
-            grads = None
+            grads = zeros(params)
             for r, obj in enumerate(sched.at(n)):
-                g, _ = grad_fns[obj](params, batches[obj], key, np.int32(n), np.int32(r), np.float32(0.25))
-                grads = g if grads is None else add_grads(grads, g)
+                grads, _ = grad_fns[obj](params, grads, batches[obj], key, np.int32(n), np.int32(r),
+                                         np.float32(0.25))
             return apply_fn(params, opt_state, grads, np.int32(n))
 
         # compile every objective the schedule will use (not only update 0's) outside the timing
         for obj in sorted(set(sched.period), key=lambda o: o.value):
-            jax.block_until_ready(grad_fns[obj](params, batches[obj], key, np.int32(0), np.int32(0), w))
+            jax.block_until_ready(grad_call(obj))
+        acc.clear()  # the sums of the per-objective timings are no longer needed
         params, opt_state, _ = update(params, opt_state, 0)  # warm-up (apply compile)
         total_t, total_tok, total_flops = 0.0, 0, 0.0
         period = len(sched.period) // 4  # updates per schedule period

@@ -26,7 +26,7 @@ from dynin_jax.train.config import TrainConfig
 from dynin_jax.train.data_feed import BatchFeed, build_feed
 from dynin_jax.train.metrics import MetricsWriter
 from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer
-from dynin_jax.train.step import LossSettings, add_grads, make_apply_fn, make_grad_fn
+from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, zero_grads
 
 log = logging.getLogger("dynin_jax.train")
 BATCH_KEYS = ("tokens", "attn_mask", "action_norm", "action_norm_valid")  # what the grad fns read
@@ -74,6 +74,7 @@ class Trainer:
         self.grad_fns = {obj: make_grad_fn(self.graphdef, self.layouts[obj], self.space, self.settings,
                                            self.mesh, sh.ACTIVATION_RULES, self.p_shard)
                          for obj in self.layouts}
+        self.zero_grads = zero_grads(self.p_shard)
         self.apply_fn = make_apply_fn(self.tx, self.lr, opt_shardings=self.o_shard,
                                       offload_opt_state=offload)
         self.base_key = jax.random.key(cfg.run.seed + 1)
@@ -141,7 +142,7 @@ class Trainer:
         """One optimizer update. Metrics: per objective the mean over its requests, plus grad_norm, lr."""
         cfg = self.cfg
         accum = cfg.optim.accum_steps
-        grads = None
+        grads = self.zero_grads(state.params)
         per_obj: dict[str, list[dict]] = {}
         micro_steps = []
         for a in range(accum):
@@ -152,9 +153,8 @@ class Trainer:
                 host = self.feed.batch(obj, n, r)
                 batch = sh.shard_batch({k: host[k] for k in BATCH_KEYS}, self.mesh)
                 weight = np.float32(cfg.objectives.lambda_of(obj) / len(requests) / accum)
-                g, m = self.grad_fns[obj](state.params, batch, self.base_key, np.int32(n),
-                                          np.int32(r), weight)
-                grads = g if grads is None else add_grads(grads, g)
+                grads, m = self.grad_fns[obj](state.params, grads, batch, self.base_key, np.int32(n),
+                                              np.int32(r), weight)
                 per_obj.setdefault(obj.value, []).append(m)
                 micro_steps[-1].append((obj, m["mdm"], m.get("bin_mae")))
         params, opt_state, metrics = self.apply_fn(state.params, state.opt_state, grads,

@@ -57,22 +57,27 @@ def request_loss(graphdef, params, batch, key, layout: LayoutSpec, space: TokenS
 
 def make_grad_fn(graphdef, layout: LayoutSpec, space: TokenSpace, settings: LossSettings,
                  mesh=None, activation_rules=None, param_shardings=None) -> Callable:
-    """(params, batch, key, micro_step, request, weight) -> (grads * weight, metrics), jitted once
-    per layout. The masking key is fold_in(fold_in(key, micro_step), request), derived on device.
+    """(params, acc, batch, key, micro_step, request, weight) -> (acc + grads * weight, metrics), jitted
+    once per layout. The masking key is fold_in(fold_in(key, micro_step), request), derived on device.
+
+    acc is the running gradient sum of the update (params' tree, dtypes and shardings; start it with
+    `zero_grads`) and is donated: the sum is updated in place, so an update holds one gradient-sized
+    buffer, where adding a separate gradient to it would hold two (1b, batch 16: the mixed schedule
+    did not fit an H100 that way).
 
     With a mesh, calls run inside `activation_sharding` so the model's logical activation
     constraints are placed when the function is traced."""
 
-    def fn(params, batch, key, micro_step, request, weight):
+    def fn(params, acc, batch, key, micro_step, request, weight):
         key = jax.random.fold_in(jax.random.fold_in(key, micro_step), request)
 
         def loss(p):
             total, metrics = request_loss(graphdef, p, batch, key, layout, space, settings)
             return weight * total, metrics
         (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(params)
-        return grads, metrics
+        return jax.tree.map(jnp.add, acc, grads), metrics
 
-    kw = {}
+    kw = {"donate_argnums": 1}
     if param_shardings is not None:
         kw["out_shardings"] = (param_shardings, None)
     jitted = jax.jit(fn, **kw)
@@ -86,11 +91,10 @@ def make_grad_fn(graphdef, layout: LayoutSpec, space: TokenSpace, settings: Loss
     return call
 
 
-add_grads = jax.jit(lambda acc, g: jax.tree.map(jnp.add, acc, g), donate_argnums=0)
-
-
-def zeros_like_tree(tree):
-    return jax.tree.map(jnp.zeros_like, tree)
+def zero_grads(param_shardings=None) -> Callable:
+    """jit(params -> zeros of the same tree, dtypes and shardings): the start of an update's gradient sum."""
+    kw = {} if param_shardings is None else {"out_shardings": param_shardings}
+    return jax.jit(lambda params: jax.tree.map(jnp.zeros_like, params), **kw)
 
 
 def make_apply_fn(tx: optax.GradientTransformation, lr_schedule: optax.Schedule, *,
