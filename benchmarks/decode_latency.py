@@ -21,6 +21,7 @@ Every line of output is one JSON object.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -61,6 +62,11 @@ def timed(fn, repeats: int) -> dict:
         times.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
             "min_ms": float(np.min(times)), "out": out}
+
+
+def digest(x) -> str:
+    """Short SHA-1 of an array's bytes: equal decoded tokens across runs (e.g. XLA flag sets) at a glance."""
+    return hashlib.sha1(np.ascontiguousarray(np.asarray(x)).tobytes()).hexdigest()[:12]
 
 
 def profile(args, label: str, fn, **extra) -> None:
@@ -193,7 +199,7 @@ def latency_run(args) -> None:
             profile(args, f"fixed_{cache}_e{int(e)}", fn, evals=e)
             pts.append((e, t["median_ms"]))
             emit(kind="fixed_evals", cache=cache, tokens_per_step=k, evals=e, query_ms=t["median_ms"],
-                 p90_ms=t["p90_ms"])
+                 p90_ms=t["p90_ms"], tokens_sha1=digest(t["out"].tokens))
         e, ms = np.asarray(pts).T
         step_ms, prefill_ms = np.polyfit(e - 1, ms, 1)
         emit(kind="fit", cache=cache, prefill_ms=float(prefill_ms), step_ms=float(step_ms))
