@@ -1,9 +1,10 @@
-"""Does the K/V cache layout change the cached step's attention time? (issue 6)
+"""Does the K/V cache layout change the XLA softmax path of a cached step? (issue 6)
 
-A cached decoding step attends T queries to C cached keys per layer. Its GEMMs batch over (B, N): with
-the cache stored [B, C, N, H] (positions before heads) XLA first transposes the cached keys and values
-to [B, N, ...], 2 x C x N x H values per layer and step; stored [B, N, C, H] (the KVCache layout since
-the ninth session) the GEMMs read it as it is. This times one layer's cached attention both ways at
+A cached decoding step attends T queries to C cached keys per layer. XLA's GEMMs for it batch over
+(B, N): with the cache stored [B, C, N, H] (positions before heads, the KVCache layout again since the
+thirteenth session, for the prefill and the Pallas kernel) XLA first transposes the cached keys and
+values to [B, N, ...], 2 x C x N x H values per layer and step; stored [B, N, C, H] (the ninth to twelfth
+sessions' layout) the GEMMs read it as it is. This times one layer's XLA cached attention both ways at
 the `8b` decode shapes and counts transposes/copies of cache-sized arrays in the optimized HLO.
 
     python benchmarks/cache_layout.py                  # 8b shapes: T=35, C=2048, N=32, H=128
@@ -31,22 +32,23 @@ from dynin_jax.model.attention import attention_with_context  # noqa: E402
 
 
 def positions_first(q, k, v, k_ctx_bcnh, v_ctx_bcnh):
-    """The previous layout's two-part softmax: cache [B, C, N, H] (same function, other layout)."""
+    """The KVCache layout [B, C, N, H] through the model's own `attention_with_context`."""
+    return attention_with_context(q, k, v, None, k_ctx_bcnh, v_ctx_bcnh, None, "xla")
+
+
+def heads_first(q, k, v, k_ctx_bnch, v_ctx_bnch):
+    """The ninth to twelfth sessions' layout [B, N, C, H]: the same two-part softmax, its GEMMs batched
+    over (B, N) reading the cache as stored."""
     scale = 1.0 / float(np.sqrt(q.shape[-1]))
-    la = jnp.einsum("btnh,bsnh->bnts", q, k_ctx_bcnh, preferred_element_type=jnp.float32) * scale
+    la = jnp.einsum("btnh,bnsh->bnts", q, k_ctx_bnch, preferred_element_type=jnp.float32) * scale
     lb = jnp.einsum("btnh,bsnh->bnts", q, k, preferred_element_type=jnp.float32) * scale
     m = jnp.maximum(la.max(-1, keepdims=True), lb.max(-1, keepdims=True))
     pa, pb = jnp.exp(la - m), jnp.exp(lb - m)
     den = pa.sum(-1, keepdims=True) + pb.sum(-1, keepdims=True)
     dt = q.dtype
-    out = (jnp.einsum("bnts,bsnh->btnh", (pa / den).astype(dt), v_ctx_bcnh, preferred_element_type=jnp.float32)
+    out = (jnp.einsum("bnts,bnsh->btnh", (pa / den).astype(dt), v_ctx_bnch, preferred_element_type=jnp.float32)
            + jnp.einsum("bnts,bsnh->btnh", (pb / den).astype(dt), v, preferred_element_type=jnp.float32))
     return out.astype(dt)
-
-
-def heads_first(q, k, v, k_ctx_bnch, v_ctx_bnch):
-    """The KVCache layout [B, N, C, H] through the model's own `attention_with_context`."""
-    return attention_with_context(q, k, v, None, k_ctx_bnch, v_ctx_bnch, None, "xla")
 
 
 def cache_transposes(compiled, cache_size: int) -> int:

@@ -491,7 +491,7 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
         """Every computed row stays in the cache; rows that are not context are masked out as keys.
         Gathering the context rows instead copied the whole K/V once per query (~1 GB each for 8b,
         0.75 ms on an H100); the masked rows cost the cached steps ~2 % more keys."""
-        rows = np.zeros(kv.k.shape[3], bool)
+        rows = np.zeros(kv.length, bool)
         rows[ctx_idx] = True
         valid = jnp.broadcast_to(jnp.asarray(rows), (kv.k.shape[1], rows.size))
         return model_lib.KVCache(kv.k, kv.v, valid if kv.valid is None else valid & kv.valid)

@@ -6,7 +6,9 @@ layer repeats them 32 times per step. Here one program per (batch, head) and key
 and values once, in `block_k`-row blocks, with an online softmax (fp32 logits, statistics and
 accumulator); with `splits > 1` the per-split partial results are merged by a small XLA fusion.
 
-Any key mask works (holes too): the mask is read per block. Lowered through Pallas-Triton on a GPU;
+The cache is read as stored, [L, B, S, N, H]: a block is `block_k` rows of one head, H contiguous values
+per row at a stride of N x H. Any key mask works (holes too): the mask is read per block. Lowered through
+Pallas-Triton on a GPU;
 elsewhere it runs in Pallas' interpreter (tests, CPU), which is exact but slow.
 """
 
@@ -42,13 +44,14 @@ def fits_triton_dot(n: int) -> bool:
     return n >= 16 and not n & (n - 1)
 
 
-def _kernel(layer_ref, q_ref, k_ref, v_ref, valid_ref, *out_refs, n_heads: int, n_rows: int, s_len: int,
+def _kernel(layer_ref, q_ref, k_ref, v_ref, valid_ref, *out_refs, n_heads: int, batch: int, s_len: int,
             split_len: int, block_k: int, scale: float):
     bn, sp = pl.program_id(0), pl.program_id(1)
-    b = bn // n_heads
-    kv = layer_ref[0] * n_rows + bn  # this (layer, batch, head) of the [L * B * N, S, H] cache
+    b, head = bn // n_heads, bn % n_heads
+    lb = layer_ref[0] * batch + b  # this (layer, batch) of the [L * B, S, N * H] cache
     q = q_ref[bn]  # [TP, H]
     tp, h = q.shape
+    cols = pl.ds(head * h, h)  # this head's values of a row
     first = sp * split_len
     n_blocks = jnp.clip((s_len - first + block_k - 1) // block_k, 0, split_len // block_k)
 
@@ -56,8 +59,8 @@ def _kernel(layer_ref, q_ref, k_ref, v_ref, valid_ref, *out_refs, n_heads: int, 
         acc, m, l = carry
         start = first + i * block_k
         inb = start + jnp.arange(block_k) < s_len
-        kb = plgpu.load(k_ref.at[kv, pl.ds(start, block_k), :], mask=inb[:, None], other=0)
-        vb = plgpu.load(v_ref.at[kv, pl.ds(start, block_k), :], mask=inb[:, None], other=0)
+        kb = plgpu.load(k_ref.at[lb, pl.ds(start, block_k), cols], mask=inb[:, None], other=0)
+        vb = plgpu.load(v_ref.at[lb, pl.ds(start, block_k), cols], mask=inb[:, None], other=0)
         ok = (plgpu.load(valid_ref.at[b, pl.ds(start, block_k)], mask=inb, other=0) != 0) & inb
         x = jnp.dot(q, kb.T, preferred_element_type=jnp.float32) * scale  # [TP, BK]
         x = jnp.where(ok[None, :], x, _NEG)
@@ -80,28 +83,28 @@ def _kernel(layer_ref, q_ref, k_ref, v_ref, valid_ref, *out_refs, n_heads: int, 
         l_ref[sp, bn] = l
 
 
-def cache_attention(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array, key_valid_bs: jax.Array | None = None,
+def cache_attention(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Array, key_valid_bs: jax.Array | None = None,
                     layer=None, blocks: CacheAttentionBlocks = CacheAttentionBlocks(),
                     interpret: bool | None = None) -> jax.Array:
     """T queries attend to the S cache rows (non-causal, scale 1/sqrt(H)); same contract and result as
     `attention.attention_over_cache(..., impl="xla")`.
 
-    q_btnh: [B, T, N, H]; k_bnsh, v_bnsh: [B, N, S, H] (the KVCache layout, read as stored), or the
-    whole cache [L, B, N, S, H] with `layer` (int, or traced int32 in [0, L)) naming the layer to read:
+    q_btnh: [B, T, N, H]; k_bsnh, v_bsnh: [B, S, N, H] (the KVCache layout, read as stored), or the
+    whole cache [L, B, S, N, H] with `layer` (int, or traced int32 in [0, L)) naming the layer to read:
     the kernel indexes it itself, so no layer slice is copied out of the cache.
     key_valid_bs: bool[B, S] or None (all real). A query with no real key gets 0.
     H must be a power of two >= 16; block_k a power of two >= 16. `interpret=None` interprets
     everywhere except on a GPU. Returns [B, T, N, H] in q's dtype.
     """
     b, t, n, h = q_btnh.shape
-    shapes = f"keys {k_bnsh.shape} / values {v_bnsh.shape}"
-    if k_bnsh.ndim == 4 and layer is None:
-        k_bnsh, v_bnsh, layer = k_bnsh[None], v_bnsh[None], 0
-    if (k_bnsh.ndim != 5 or layer is None or k_bnsh.shape[1:3] != (b, n) or k_bnsh.shape[4] != h
-            or v_bnsh.shape != k_bnsh.shape):
-        raise ValueError(f"cache_attention: {shapes} must be [B={b}, N={n}, S, H={h}], or [L, B, N, S, H] "
+    shapes = f"keys {k_bsnh.shape} / values {v_bsnh.shape}"
+    if k_bsnh.ndim == 4 and layer is None:
+        k_bsnh, v_bsnh, layer = k_bsnh[None], v_bsnh[None], 0
+    if (k_bsnh.ndim != 5 or layer is None or k_bsnh.shape[1] != b or k_bsnh.shape[3:] != (n, h)
+            or v_bsnh.shape != k_bsnh.shape):
+        raise ValueError(f"cache_attention: {shapes} must be [B={b}, S, N={n}, H={h}], or [L, B, S, N, H] "
                          f"with a layer index, for queries {q_btnh.shape}")
-    n_layers, s = k_bnsh.shape[0], k_bnsh.shape[3]
+    n_layers, s = k_bsnh.shape[0], k_bsnh.shape[2]
     if isinstance(layer, (int, np.integer)) and not 0 <= layer < n_layers:  # a traced index is the caller's to bound
         raise ValueError(f"cache_attention: layer={layer} is outside the cache's {n_layers} layers")
     if key_valid_bs is not None and key_valid_bs.shape != (b, s):
@@ -112,23 +115,23 @@ def cache_attention(q_btnh: jax.Array, k_bnsh: jax.Array, v_bnsh: jax.Array, key
             raise ValueError(f"cache_attention: {name}={v} must be a power of two >= 16")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
-    return _cache_attention(q_btnh, k_bnsh, v_bnsh, key_valid_bs, jnp.reshape(jnp.asarray(layer, jnp.int32), (1,)),
+    return _cache_attention(q_btnh, k_bsnh, v_bsnh, key_valid_bs, jnp.reshape(jnp.asarray(layer, jnp.int32), (1,)),
                             blocks=bl, interpret=interpret)
 
 
 @functools.partial(jax.jit, static_argnames=("blocks", "interpret"))
-def _cache_attention(q_btnh, k_lbnsh, v_lbnsh, key_valid_bs, layer, *, blocks: CacheAttentionBlocks,
+def _cache_attention(q_btnh, k_lbsnh, v_lbsnh, key_valid_bs, layer, *, blocks: CacheAttentionBlocks,
                      interpret: bool):
-    """cache_attention after its checks: k, v [L, B, N, S, H]; layer int32[1]."""
+    """cache_attention after its checks: k, v [L, B, S, N, H]; layer int32[1]."""
     b, t, n, h = q_btnh.shape
-    n_layers, s = k_lbnsh.shape[0], k_lbnsh.shape[3]
+    n_layers, s = k_lbsnh.shape[0], k_lbsnh.shape[2]
     bl = blocks
     tp = triton_rows(t)
     split_len = -(-s // (bl.splits * bl.block_k)) * bl.block_k  # a whole number of blocks per split
-    q = jnp.swapaxes(q_btnh, 1, 2).reshape(b * n, t, h).astype(k_lbnsh.dtype)
+    q = jnp.swapaxes(q_btnh, 1, 2).reshape(b * n, t, h).astype(k_lbsnh.dtype)
     q = jnp.pad(q, ((0, 0), (0, tp - t), (0, 0)))
     valid = (jnp.ones((b, s), jnp.int32) if key_valid_bs is None else key_valid_bs.astype(jnp.int32))
-    kernel = functools.partial(_kernel, n_heads=n, n_rows=b * n, s_len=s, split_len=split_len,
+    kernel = functools.partial(_kernel, n_heads=n, batch=b, s_len=s, split_len=split_len,
                                block_k=bl.block_k, scale=1.0 / float(np.sqrt(h)))
     if bl.splits == 1:
         out_shape = jax.ShapeDtypeStruct((b * n, tp, h), q_btnh.dtype)
@@ -140,7 +143,7 @@ def _cache_attention(q_btnh, k_lbnsh, v_lbnsh, key_valid_bs, layer, *, blocks: C
     extra = {} if params is None else {"compiler_params": params}
     out = pl.pallas_call(kernel, out_shape=out_shape, grid=(b * n, bl.splits), interpret=interpret,
                          name="cache_attention", **extra)(
-        layer, q, k_lbnsh.reshape(n_layers * b * n, s, h), v_lbnsh.reshape(n_layers * b * n, s, h), valid)
+        layer, q, k_lbsnh.reshape(n_layers * b, s, n * h), v_lbsnh.reshape(n_layers * b, s, n * h), valid)
     if bl.splits > 1:
         o, m, l = out
         w = jnp.exp(m - jnp.max(m, axis=0, keepdims=True))

@@ -5,7 +5,7 @@ of context positions (before and after the target spans), and a later forward of
 positions attends to the cached keys plus its own. Keys are stored after RoPE, so each cached row
 carries its own position and the order of the rows is irrelevant.
 
-    hidden, kv = forward_with_kv(graphdef, params, tokens)           # full sequence, [L, B, N, S, H]
+    hidden, kv = forward_with_kv(graphdef, params, tokens)           # full sequence, [L, B, S, N, H]
     cache = take_positions(kv, context_idx)                           # keep the fixed context rows
     hidden_t, _ = forward_with_context(graphdef, params, tokens[:, target_idx], cache,
                                        positions=target_idx)
@@ -21,11 +21,12 @@ import numpy as np
 
 
 class KVCache(NamedTuple):
-    """k, v: [L, B, N, S, H] (k after RoPE) in the compute dtype; valid: bool[B, S] or None (all real).
+    """k, v: [L, B, S, N, H] (k after RoPE) in the compute dtype; valid: bool[B, S] or None (all real).
 
-    Heads before positions: the cached step's attention contracts over H (scores) and S (values) with
-    (B, N) as batch dimensions, which then lead in memory, so the GEMMs read the cache as stored
-    instead of first transposing 2 x C x D values per layer and step.
+    Positions before heads, the order in which a layer's projections produce K/V: a full forward stores
+    them without a transpose (8b prefill: benchmarks/RESULTS.md, issue 6), and the Pallas cache kernel
+    of the cached steps reads one head's rows with a stride. (XLA's softmax over the cache, the path off
+    the GPU, transposes the layer's keys and values to heads-first order for its GEMMs.)
     """
 
     k: jax.Array
@@ -34,7 +35,7 @@ class KVCache(NamedTuple):
 
     @property
     def length(self) -> int:
-        return self.k.shape[3]
+        return self.k.shape[2]
 
     def nbytes(self) -> int:
         return int(self.k.size * self.k.dtype.itemsize + self.v.size * self.v.dtype.itemsize)
@@ -47,10 +48,10 @@ def take_positions(cache: KVCache, positions) -> KVCache:
     if idx.ndim != 1:
         raise ValueError(f"take_positions: positions must be 1-D, got shape {idx.shape}")
     valid = None if cache.valid is None else jnp.take(cache.valid, idx, axis=1)
-    return KVCache(jnp.take(cache.k, idx, axis=3), jnp.take(cache.v, idx, axis=3), valid)
+    return KVCache(jnp.take(cache.k, idx, axis=2), jnp.take(cache.v, idx, axis=2), valid)
 
 
 def empty_cache(n_layers: int, batch: int, length: int, n_heads: int, head_dim: int, dtype) -> KVCache:
-    """Zeros [L, B, N, S, H] with every row valid (a placeholder of the right shapes)."""
-    shape = (n_layers, batch, n_heads, length, head_dim)
+    """Zeros [L, B, S, N, H] with every row valid (a placeholder of the right shapes)."""
+    shape = (n_layers, batch, length, n_heads, head_dim)
     return KVCache(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype), None)

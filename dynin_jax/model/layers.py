@@ -114,7 +114,7 @@ def layer_forward_kv(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax
     """One block that also returns its own K/V (k after RoPE): (x_out [B, T, D], k, v [B, T, N, H]).
 
     context_kv: None (attend to the T positions themselves, i.e. `layer_forward`), or
-      (k_ctx [B, N, C, H], v_ctx [B, N, C, H], valid_ctx bool[B, C] | None): cached keys/values of C
+      (k_ctx [B, C, N, H], v_ctx [B, C, N, H], valid_ctx bool[B, C] | None): cached keys/values of C
       other positions; the T queries attend to those C keys plus their own T keys (bidirectional).
     out_rows: None, or static row indices int[R] (no context_kv): x_out is [B, R, D], those rows of the
       full result (pad rows too: their attention output is zero, as in the full forward); K/V still
@@ -143,18 +143,18 @@ def layer_forward_into_cache(x_btd: jax.Array, layer: dict[str, jax.Array], cos_
                              ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """One block of a cached step whose own K/V go into the cache before it attends (one softmax).
 
-    k_all, v_all: the whole cache [L, B, N, S, H]; index: this layer (int or traced int32).
+    k_all, v_all: the whole cache [L, B, S, N, H]; index: this layer (int or traced int32).
     runs: static (first token, first cache row, count) triples: token rows t0..t0+count-1 are written
     to cache rows r0.. of layer `index` (rows not named, e.g. padding, are not written).
     key_valid_bs: bool[B, S] of the cache after the write, or None. Returns (x_out, k_all, v_all).
     """
     q, k, v = attention_inputs(x_btd, layer, cos_blh, sin_blh, n_heads=n_heads, head_dim=head_dim, eps=eps)
-    kt, vt = jnp.swapaxes(k, 1, 2).astype(k_all.dtype), jnp.swapaxes(v, 1, 2).astype(v_all.dtype)
+    kt, vt = k.astype(k_all.dtype), v.astype(v_all.dtype)
     zero = jnp.zeros((), jnp.int32)
     for t0, r0, n in runs:
-        start = (jnp.asarray(index, jnp.int32), zero, zero, jnp.int32(r0), zero)
-        k_all = jax.lax.dynamic_update_slice(k_all, kt[None, :, :, t0:t0 + n], start)
-        v_all = jax.lax.dynamic_update_slice(v_all, vt[None, :, :, t0:t0 + n], start)
+        start = (jnp.asarray(index, jnp.int32), zero, jnp.int32(r0), zero, zero)
+        k_all = jax.lax.dynamic_update_slice(k_all, kt[None, :, t0:t0 + n], start)
+        v_all = jax.lax.dynamic_update_slice(v_all, vt[None, :, t0:t0 + n], start)
     ctx = attention_over_layer_cache(q, k_all, v_all, index, key_valid_bs, attention_impl)
     if valid_bt is not None:
         ctx = jnp.where(valid_bt[:, :, None, None], ctx, jnp.zeros((), ctx.dtype))

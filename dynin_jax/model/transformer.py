@@ -227,7 +227,7 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
         layer, k_ctx, v_ctx = xs
         ctx = None if k_ctx is None else (k_ctx, v_ctx, ctx_valid)
         x_, k, v = layer_fn(x_, layer, cos, sin, valid, context_kv=ctx, out_rows=rows)
-        return x_, (jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2))  # cache layout [B, N, T, H]
+        return x_, (k, v)  # the cache layout [B, T, N, H], as the projections make them
 
     ctx_k = None if context is None else context.k
     ctx_v = None if context is None else context.v
@@ -249,7 +249,7 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
             return (x_, jax.lax.dynamic_update_index_in_dim(kb, k, i, 0),
                     jax.lax.dynamic_update_index_in_dim(vb, v, i, 0))
         b, t = x.shape[:2]
-        buf = jnp.zeros((n, b, cfg.n_heads, t, cfg.head_dim), x.dtype)
+        buf = jnp.zeros((n, b, t, cfg.n_heads, cfg.head_dim), x.dtype)
         x, kb, vb = jax.lax.fori_loop(0, n - 1, step, (x, buf, buf))
         x, (k, v) = body(x, last(n - 1), out_rows)
         return x, kb.at[n - 1].set(k), vb.at[n - 1].set(v)
@@ -262,12 +262,11 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
 
 
 def _check_cache(cfg: ModelConfig, cache: KVCache, batch: int, rows: str) -> None:
-    """A clear error unless cache k/v are [L, B, N, rows, H] for this model and batch."""
-    want = (cfg.n_layers, batch, cfg.n_heads)
-    if (cache.k.ndim != 5 or cache.k.shape[:3] != want or cache.k.shape[4] != cfg.head_dim
-            or cache.v.shape != cache.k.shape):
-        raise ValueError(f"KV cache k {cache.k.shape} / v {cache.v.shape} must be [L={want[0]}, "
-                         f"B={want[1]}, N={want[2]}, {rows}, H={cfg.head_dim}]")
+    """A clear error unless cache k/v are [L, B, rows, N, H] for this model and batch."""
+    if (cache.k.ndim != 5 or cache.k.shape[:2] != (cfg.n_layers, batch)
+            or cache.k.shape[3:] != (cfg.n_heads, cfg.head_dim) or cache.v.shape != cache.k.shape):
+        raise ValueError(f"KV cache k {cache.k.shape} / v {cache.v.shape} must be [L={cfg.n_layers}, "
+                         f"B={batch}, {rows}, N={cfg.n_heads}, H={cfg.head_dim}]")
 
 
 def _inference_inputs(graphdef, params, tokens, attn_mask, positions, attention_impl, layers, cache_kernels=False):
@@ -318,7 +317,7 @@ def forward_with_kv(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.Array
     """Full forward that also returns every layer's K/V.
 
     tokens: int32[B, S]; attn_mask: bool[B, S] or None. Returns (hidden [B, S, D] after ln_f, equal to
-    `final_hidden`; KVCache with k, v [L, B, N, S, H] (k after RoPE) and valid = attn_mask).
+    `final_hidden`; KVCache with k, v [L, B, S, N, H] (k after RoPE) and valid = attn_mask).
     layers: stacked layer arrays to use instead of params' blocks (e.g. `fuse_projections(params)`).
     out_rows: None, or static row indices int[R]: hidden is [B, R, D], equal to `final_hidden[:, out_rows]`,
     computed without the last layer's attention output and MLP on the other rows (K/V unchanged).
@@ -333,7 +332,7 @@ def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.
     """Forward of T positions that attend to cached K/V of C other positions plus their own.
 
     tokens: int32[B, T]; positions: int[B, T] or int[T] (their RoPE positions in the full sequence,
-    required); context: KVCache [L, B, N, C, H]; attn_mask: bool[B, T] or None.
+    required); context: KVCache [L, B, C, N, H]; attn_mask: bool[B, T] or None.
     attention_impl: overrides ModelConfig.attention_impl for this call ("xla" attends without
     concatenating the cached keys; on GPU it beat cuDNN for 35 queries x 2k keys, jax_stack.md §12).
     Returns (hidden [B, T, D] after ln_f; KVCache of the T positions). With `context` taken from

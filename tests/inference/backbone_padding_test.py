@@ -37,14 +37,14 @@ def test_padded_forwards_equal_the_unpadded_model(model, fused):
         h, kv = jax.jit(bb.forward_kv)(p, tokens)
         np.testing.assert_allclose(jax.jit(bb.forward)(p, tokens), want_h, atol=2e-5, err_msg=f"pad {pad}")
         rows = -(-PO_GOAL.length // pad) * pad
-        assert kv.k.shape == want_kv.k.shape[:3] + (rows, CFG.head_dim)
+        assert kv.k.shape == want_kv.k.shape[:2] + (rows,) + want_kv.k.shape[3:]
         if pad == 1:
             assert kv.valid is None
         else:  # the padding rows stay in the cache, marked invalid
             np.testing.assert_array_equal(kv.valid, np.arange(rows)[None].repeat(2, 0) < PO_GOAL.length)
         np.testing.assert_allclose(h, want_h, atol=2e-5)
-        np.testing.assert_allclose(kv.k[:, :, :, :PO_GOAL.length], want_kv.k, atol=2e-5)
-        np.testing.assert_allclose(kv.v[:, :, :, :PO_GOAL.length], want_kv.v, atol=2e-5)
+        np.testing.assert_allclose(kv.k[:, :, :PO_GOAL.length], want_kv.k, atol=2e-5)
+        np.testing.assert_allclose(kv.v[:, :, :PO_GOAL.length], want_kv.v, atol=2e-5)
         ctx_fn = jax.jit(bb.forward_context, static_argnums=2)
         np.testing.assert_allclose(ctx_fn(p, tokens[:, act], tuple(act), cache), want_ctx, atol=2e-5)
     scanned = model_backbone(graphdef, fused_projections=fused, pad_rows=8, unroll_cached_layers=False)

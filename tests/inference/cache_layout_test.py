@@ -1,5 +1,5 @@
-"""benchmarks/cache_layout.py: both cache layouts compute the same attention (a numpy softmax), and the
-KVCache layout needs fewer transposes of the cache in the compiled step."""
+"""benchmarks/cache_layout.py: both cache layouts compute the same attention (a numpy softmax), and XLA's
+softmax path needs fewer transposes of a heads-first cache in the compiled step."""
 
 import json
 

@@ -46,7 +46,7 @@ def test_in_place_step_equals_the_full_forward(model, scan, fused, impl):
     rows = np.zeros(PO_GOAL.length, bool)
     rows[PO_GOAL.context_positions(0)] = True
     stale = 1e3 * jax.random.normal(jax.random.key(9), kv.k.shape, kv.k.dtype)  # garbage in the target rows
-    keep = jnp.asarray(rows)[None, None, None, :, None]
+    keep = jnp.asarray(rows)[None, None, :, None, None]
     cache = model_lib.KVCache(jnp.where(keep, kv.k, stale), jnp.where(keep, kv.v, -stale),
                               jnp.broadcast_to(jnp.asarray(rows), (2, rows.size)))
     fn = jax.jit(lambda t, c: model_lib.forward_into_cache(graphdef, params, t, c, positions=act, rows=act,
@@ -94,7 +94,7 @@ def test_bad_rows_and_modes_are_named(model):
     act = PO_GOAL.active_positions(0)
     with pytest.raises(ValueError, match="rows must be 1-D with 1..35 cache rows in \\[0, 86\\)"):
         model_lib.forward_into_cache(graphdef, params, tokens[:, act], kv, positions=act, rows=act + 60)
-    with pytest.raises(ValueError, match="KV cache k .* must be \\[L=4, B=1, N=4, S, H=32\\]"):
+    with pytest.raises(ValueError, match="KV cache k .* must be \\[L=4, B=1, S, N=4, H=32\\]"):
         model_lib.forward_into_cache(graphdef, params, tokens[:, act], kv._replace(k=kv.k[:1], v=kv.v[:1]),
                                      positions=act, rows=act)
     with pytest.raises(ValueError, match="attention_impl='triton' must be 'xla' or 'cudnn' or 'pallas\\[:blocks\\]'"):

@@ -40,7 +40,7 @@ def test_cached_target_logits_equal_full_forward(model, window, partly_decoded):
     cache = model_lib.take_positions(kv, ctx)
     h_act, own = model_lib.forward_with_context(graphdef, params, tokens[:, act], cache, valid[:, act], positions=act)
     np.testing.assert_allclose(h_act, hidden[:, act], atol=2e-5)
-    np.testing.assert_allclose(own.k, kv.k[:, :, :, act], atol=2e-5)
+    np.testing.assert_allclose(own.k, kv.k[:, :, act], atol=2e-5)
     full_logits = model_lib.apply(graphdef, params, tokens, valid)
     lo, hi = SPACE.action_range(NUM_BINS)
     tgt = np.searchsorted(act, PO_GOAL.target_positions())
@@ -48,18 +48,18 @@ def test_cached_target_logits_equal_full_forward(model, window, partly_decoded):
                                full_logits[:, PO_GOAL.target_positions(), lo:hi], atol=1e-4)
 
 
-def test_cache_layout_is_heads_before_positions_and_a_wrong_layout_is_rejected(model):
+def test_cache_layout_is_positions_before_heads_and_a_wrong_layout_is_rejected(model):
     graphdef, params = model
     tokens = po_goal_query(2)
     _, kv = model_lib.forward_with_kv(graphdef, params, tokens)
-    want = (CFG.n_layers, 2, CFG.n_heads, PO_GOAL.length, CFG.head_dim)
+    want = (CFG.n_layers, 2, PO_GOAL.length, CFG.n_heads, CFG.head_dim)
     assert kv.k.shape == kv.v.shape == want and kv.length == PO_GOAL.length
     ctx = PO_GOAL.context_positions(0)
     cache = model_lib.take_positions(kv, ctx)
-    assert cache.k.shape == want[:3] + (ctx.size, CFG.head_dim)
+    assert cache.k.shape == want[:2] + (ctx.size,) + want[3:]
     act = PO_GOAL.active_positions(0)
-    old = model_lib.KVCache(cache.k.swapaxes(2, 3), cache.v.swapaxes(2, 3))  # [L, B, C, N, H]
-    with pytest.raises(ValueError, match=re.escape(f"must be [L={CFG.n_layers}, B=2, N={CFG.n_heads}, C, "
+    old = model_lib.KVCache(cache.k.swapaxes(2, 3), cache.v.swapaxes(2, 3))  # [L, B, N, C, H]
+    with pytest.raises(ValueError, match=re.escape(f"must be [L={CFG.n_layers}, B=2, C, N={CFG.n_heads}, "
                                                    f"H={CFG.head_dim}]")):
         model_lib.forward_with_context(graphdef, params, tokens[:, act], old, positions=act)
 
@@ -70,14 +70,14 @@ def test_two_part_attention_equals_concatenated_keys():
     q, k, v = (jnp.asarray(rng.normal(size=(2, 5, 3, 8)), jnp.float32) for _ in range(3))
     kc, vc = (jnp.asarray(rng.normal(size=(2, 9, 3, 8)), jnp.float32) for _ in range(2))  # [B, C, N, H]
     cval = jnp.asarray(rng.uniform(size=(2, 9)) > 0.3)
-    got = attention_with_context(q, k, v, None, kc.swapaxes(1, 2), vc.swapaxes(1, 2), cval, "xla")  # cache layout
+    got = attention_with_context(q, k, v, None, kc, vc, cval, "xla")  # the cache layout
     # reference: full attention over [context; own] with the context mask
     keys, values = jnp.concatenate([kc, k], 1), jnp.concatenate([vc, v], 1)
     mask = jnp.concatenate([cval, jnp.ones((2, 5), bool)], 1)
     want = jax.nn.dot_product_attention(q, keys, values, mask=mask[:, None, None, :])
     np.testing.assert_allclose(got, want, atol=1e-5)
     # no context at all: equals plain self-attention
-    none = attention_with_context(q, k, v, None, kc.swapaxes(1, 2), vc.swapaxes(1, 2), jnp.zeros((2, 9), bool),
+    none = attention_with_context(q, k, v, None, kc, vc, jnp.zeros((2, 9), bool),
                                   "xla")
     np.testing.assert_allclose(none, dot_product_attention(q, k, v, None), atol=1e-5)
 

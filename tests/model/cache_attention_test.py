@@ -11,20 +11,20 @@ from dynin_jax.model.cache_attention import CacheAttentionBlocks, cache_attentio
 
 
 def _numpy_attention(q, k, v, valid):
-    """q [B, T, N, H]; k, v [B, N, S, H]; valid bool[B, S] -> [B, T, N, H] (0 where a row has no key)."""
+    """q [B, T, N, H]; k, v [B, S, N, H]; valid bool[B, S] -> [B, T, N, H] (0 where a row has no key)."""
     q, k, v = (np.asarray(a, np.float64) for a in (q, k, v))
-    x = np.einsum("btnh,bnsh->bnts", q, k) / np.sqrt(q.shape[-1])
+    x = np.einsum("btnh,bsnh->bnts", q, k) / np.sqrt(q.shape[-1])
     x = np.where(valid[:, None, None, :], x, -np.inf)
     m = x.max(-1, keepdims=True)
     p = np.exp(x - np.where(np.isfinite(m), m, 0.0))
     den = p.sum(-1, keepdims=True)
     p = p / np.where(den > 0, den, 1.0)
-    return np.einsum("bnts,bnsh->btnh", p, v)
+    return np.einsum("bnts,bsnh->btnh", p, v)
 
 
 def _inputs(b, t, n, s, h, seed=0, dtype=np.float32):
     rng = np.random.default_rng(seed)
-    q, k, v = (rng.normal(size=shape).astype(dtype) for shape in ((b, t, n, h), (b, n, s, h), (b, n, s, h)))
+    q, k, v = (rng.normal(size=shape).astype(dtype) for shape in ((b, t, n, h), (b, s, n, h), (b, s, n, h)))
     valid = rng.random((b, s)) < 0.7  # holes anywhere
     return q, k, v, valid
 
@@ -53,7 +53,7 @@ def test_reads_one_layer_of_a_stacked_cache_by_a_traced_index():
     layers = 3
     q, _, _, valid = _inputs(1, 6, 2, 45, 16, seed=5)
     rng = np.random.default_rng(6)
-    k_all, v_all = (rng.normal(size=(layers, 1, 2, 45, 16)).astype(np.float32) for _ in range(2))
+    k_all, v_all = (rng.normal(size=(layers, 1, 45, 2, 16)).astype(np.float32) for _ in range(2))
     fn = jax.jit(lambda q, k, v, i: attention_over_layer_cache(q, k, v, i, jnp.asarray(valid), "pallas:16x2"))
     for i in range(layers):
         got = fn(jnp.asarray(q), jnp.asarray(k_all), jnp.asarray(v_all), jnp.int32(i))
@@ -73,17 +73,17 @@ def test_bf16_keeps_fp32_softmax():
 
 
 def test_bad_shapes_and_tilings_are_named():
-    q, k, v = jnp.zeros((1, 4, 2, 16)), jnp.zeros((1, 2, 40, 16)), jnp.zeros((1, 2, 40, 16))
-    with pytest.raises(ValueError, match=r"keys \(1, 3, 40, 16\) .* must be \[B=1, N=2, S, H=16\]"):
-        cache_attention(q, jnp.zeros((1, 3, 40, 16)), jnp.zeros((1, 3, 40, 16)))
+    q, k, v = jnp.zeros((1, 4, 2, 16)), jnp.zeros((1, 40, 2, 16)), jnp.zeros((1, 40, 2, 16))
+    with pytest.raises(ValueError, match=r"keys \(1, 40, 3, 16\) .* must be \[B=1, S, N=2, H=16\]"):
+        cache_attention(q, jnp.zeros((1, 40, 3, 16)), jnp.zeros((1, 40, 3, 16)))
     with pytest.raises(ValueError, match=r"key_valid \(1, 39\) must be \[B=1, S=40\]"):
         cache_attention(q, k, v, jnp.ones((1, 39), bool))
     with pytest.raises(ValueError, match="block_k=24 must be a power of two >= 16"):
         cache_attention(q, k, v, blocks=CacheAttentionBlocks(24))
     with pytest.raises(ValueError, match="layer=2 is outside the cache's 2 layers"):
-        cache_attention(q, jnp.zeros((2, 1, 2, 40, 16)), jnp.zeros((2, 1, 2, 40, 16)), layer=2)
+        cache_attention(q, jnp.zeros((2, 1, 40, 2, 16)), jnp.zeros((2, 1, 40, 2, 16)), layer=2)
     with pytest.raises(ValueError, match="H=24 must be a power of two >= 16"):
-        cache_attention(jnp.zeros((1, 4, 2, 24)), jnp.zeros((1, 2, 40, 24)), jnp.zeros((1, 2, 40, 24)))
+        cache_attention(jnp.zeros((1, 4, 2, 24)), jnp.zeros((1, 40, 2, 24)), jnp.zeros((1, 40, 2, 24)))
 
 
 def test_parse_round_trips_and_rejects():
