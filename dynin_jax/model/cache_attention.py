@@ -8,8 +8,7 @@ accumulator); with `splits > 1` the per-split partial results are merged by a sm
 
 The cache is read as stored, [L, B, S, N, H]: a block is `block_k` rows of one head, H contiguous values
 per row at a stride of N x H. Any key mask works (holes too): the mask is read per block. Lowered through
-Pallas-Triton on a GPU;
-elsewhere it runs in Pallas' interpreter (tests, CPU), which is exact but slow.
+Pallas-Triton on a GPU; elsewhere it runs in Pallas' interpreter (tests, CPU), which is exact but slow.
 """
 
 from __future__ import annotations
