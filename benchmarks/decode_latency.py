@@ -36,6 +36,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from benchmarks.profile_summary import summarize, trace_calls  # noqa: E402
 from dynin_jax import model as model_lib  # noqa: E402
+from dynin_jax.model.attention import is_pallas, pallas_blocks  # noqa: E402
 from dynin_jax.inference.decode import (CACHED_ATTENTION, DECODE_COMPILER_OPTIONS,  # noqa: E402
                                        cached_step_attention)
 from dynin_jax.inference import (DecodeSettings, SpanSchedule, build_query, fused_decode_params,  # noqa: E402
@@ -267,12 +268,11 @@ def agreement_run(args) -> None:
 
 def _context_attention(text: str) -> str:
     """--context-attention: auto, xla, cudnn, pallas or pallas:<blocks> (checked when parsed, not at compile)."""
-    if text in ("auto", "xla", "cudnn", "pallas"):
+    if text in ("auto", "xla", "cudnn"):
         return text
-    if text.startswith("pallas:"):
-        from dynin_jax.model.cache_attention import CacheAttentionBlocks
+    if is_pallas(text):
         try:
-            CacheAttentionBlocks.parse(text[7:])
+            pallas_blocks(text)
         except ValueError as e:
             raise argparse.ArgumentTypeError(str(e)) from None
         return text

@@ -132,15 +132,22 @@ def is_pallas(impl: str) -> bool:
     return impl == "pallas" or impl.startswith("pallas:")
 
 
+def pallas_blocks(impl: str):
+    """The tiling an impl string "pallas" / "pallas:<blocks>" names -> CacheAttentionBlocks (ValueError if bad)."""
+    from dynin_jax.model.cache_attention import CacheAttentionBlocks
+    if not is_pallas(impl):
+        raise ValueError(f"attention impl={impl!r} is not 'pallas' or 'pallas:<blocks>'")
+    return CacheAttentionBlocks.parse(impl[len("pallas:"):]) if impl != "pallas" else CacheAttentionBlocks()
+
+
 def attention_over_layer_cache(q_btnh: jax.Array, k_all: jax.Array, v_all: jax.Array, index,
                                key_valid_bs: jax.Array | None, impl: str = "xla") -> jax.Array:
     """`attention_over_cache` over layer `index` (int or traced int32) of a whole cache [L, B, S, N, H].
     The Pallas kernel reads the layer in place; the others take the layer's slice first."""
     if is_pallas(impl):
-        from dynin_jax.model.cache_attention import CacheAttentionBlocks, cache_attention
-        blocks = CacheAttentionBlocks.parse(impl[7:]) if impl != "pallas" else CacheAttentionBlocks()
+        from dynin_jax.model.cache_attention import cache_attention
         valid = None if key_valid_bs is None else key_valid_bs.astype(bool)
-        return cache_attention(q_btnh, k_all, v_all, valid, layer=index, blocks=blocks)
+        return cache_attention(q_btnh, k_all, v_all, valid, layer=index, blocks=pallas_blocks(impl))
     k_l = jax.lax.dynamic_index_in_dim(k_all, index, keepdims=False)
     v_l = jax.lax.dynamic_index_in_dim(v_all, index, keepdims=False)
     return attention_over_cache(q_btnh, k_l, v_l, key_valid_bs, impl)

@@ -6,7 +6,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from dynin_jax.model.attention import attention_over_layer_cache
+from dynin_jax.model.attention import attention_over_layer_cache, pallas_blocks
 from dynin_jax.model.cache_attention import CacheAttentionBlocks, cache_attention
 
 
@@ -89,6 +89,9 @@ def test_bad_shapes_and_tilings_are_named():
 def test_parse_round_trips_and_rejects():
     b = CacheAttentionBlocks.parse("64x8")
     assert b == CacheAttentionBlocks(64, 8, 4, 2) and CacheAttentionBlocks.parse(b.tag()) == b
+    assert pallas_blocks("pallas:64x8") == b and pallas_blocks("pallas") == CacheAttentionBlocks()
+    with pytest.raises(ValueError, match="impl='xla' is not 'pallas' or 'pallas:<blocks>'"):
+        pallas_blocks("xla")
     for bad in ("", "64xx2", "0x2", "1x2x3x4x5", "a"):
         with pytest.raises(ValueError, match="expected 'block_k"):
             CacheAttentionBlocks.parse(bad)
