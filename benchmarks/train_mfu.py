@@ -44,6 +44,12 @@ def timed(fn, iters: int) -> list[float]:
     return out
 
 
+def peak_gib(dev) -> float | None:
+    """The device's peak bytes in use so far in this process (GiB); None where the backend keeps no stats."""
+    stats = dev.memory_stats() or {}
+    return round(stats["peak_bytes_in_use"] / 2**30, 2) if "peak_bytes_in_use" in stats else None
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--preset", default="tiny")
@@ -108,7 +114,7 @@ def main():
         emit({**common, "bench": "train_grad", "objective": obj.value, "seq": L, "step_ms": 1e3 * t,
               "tokens_per_s": args.batch * L / t, "tflops_per_device": flops[obj] / t / 1e12,
               "mfu": flops[obj] / t / (args.peak_tflops * 1e12),
-              "compile_s": compile_s, "times_ms": [round(1e3 * x, 2) for x in times]})
+              "compile_s": compile_s, "peak_gib": peak_gib(dev), "times_ms": [round(1e3 * x, 2) for x in times]})
         if args.profile:
             try:
                 path = trace_calls(lambda: grad_call(obj),
@@ -148,7 +154,7 @@ def main():
         emit({**common, "bench": "train_update_mixed", "requests_per_update": 4, "updates": len(times),
               "update_ms": 1e3 * total_t / len(times), "tokens_per_s": total_tok / total_t,
               "tflops_per_device": total_flops / total_t / 1e12,
-              "mfu": total_flops / total_t / (args.peak_tflops * 1e12),
+              "mfu": total_flops / total_t / (args.peak_tflops * 1e12), "peak_gib": peak_gib(dev),
               "times_ms": [round(1e3 * x, 2) for x in times]})
 
 

@@ -1,14 +1,17 @@
 """Named rematerialisation policies (MaxText naming); the config holds only the name.
 
 The forward tags activations with `jax.ad_checkpoint.checkpoint_name`:
-`query_proj`, `key_proj`, `value_proj` (q/k/v projections, before RoPE; `qkv_proj` when they are fused),
+`attn_norm_out`, `ff_norm_out` (the two pre-norm outputs), `query_proj`, `key_proj`, `value_proj` (q/k/v
+projections, before RoPE; `qkv_proj` when they are fused), `query_rope`, `key_rope` (q and k after RoPE),
 `context` (attention output, [B, T, N, H]), `out_proj` (attention output projection), `mlpwi_0` (gate,
 ff_proj), `mlpwi_1` (up_proj; `mlpwi` for both fused), `mlpwo` (ff_out). A policy decides which of them
 the backward pass keeps instead of recomputing; the layer input is always kept.
 
-`minimal_with_attention` also keeps what cuDNN's flash attention returns for its backward (the output
-and the softmax statistics), so the backward does not run the attention forward a second time; naming
-the attention output (`minimal_with_context`) cannot do that, the statistics are not named.
+`minimal_with_attention` keeps q and k after RoPE where `minimal` keeps them before (same bytes; the
+backward of RoPE needs no input, so nothing re-runs RoPE), and also what cuDNN's flash attention returns
+for its backward (the output and the softmax statistics), so the backward does not run the attention
+forward a second time; naming the attention output (`minimal_with_context`) cannot do that, the
+statistics are not named.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ _cp = jax.checkpoint_policies
 QKV_NAMES = ("query_proj", "key_proj", "value_proj", "qkv_proj")
 PROJ_NAMES = QKV_NAMES + ("out_proj",)
 MLP_NAMES = ("mlpwi_0", "mlpwi_1", "mlpwi", "mlpwo")
+ROPE_NAMES = ("query_rope", "key_rope")
 CONTEXT_NAME = "context"
 # Primitives of jax's cuDNN flash attention forward (jax._src.cudnn.fused_attention_stablehlo): the
 # wrapper is what a traced jaxpr holds; its outputs are the attention output and the softmax statistics.
@@ -41,8 +45,9 @@ REMAT_POLICIES = {
     "save_dots": _cp.dots_saveable,
     "minimal": _cp.save_only_these_names(*PROJ_NAMES, *MLP_NAMES),
     "minimal_with_context": _cp.save_only_these_names(*PROJ_NAMES, *MLP_NAMES, CONTEXT_NAME),
-    "minimal_with_attention": _cp.save_from_both_policies(_cp.save_only_these_names(*PROJ_NAMES, *MLP_NAMES),
-                                                          attention_kernel_outputs),
+    "minimal_with_attention": _cp.save_from_both_policies(
+        _cp.save_only_these_names(*ROPE_NAMES, "value_proj", "qkv_proj", "out_proj", *MLP_NAMES),
+        attention_kernel_outputs),
 }
 
 

@@ -1,6 +1,6 @@
 """Remat policies: `minimal_with_attention` keeps what cuDNN flash attention's forward hands its backward
-(output and softmax statistics), `minimal` recomputes it. cuDNN's version and capability checks are stubbed
-so the layer can be traced on CPU; nothing is lowered or run."""
+(output and softmax statistics) and q/k after RoPE, `minimal` recomputes both. cuDNN's version and
+capability checks are stubbed so the layer can be traced on CPU; nothing is lowered or run."""
 
 from unittest import mock
 
@@ -44,15 +44,17 @@ def test_minimal_with_attention_saves_the_flash_forward_outputs():
     saved = _saved("minimal_with_attention")
     from_kernel = [d for d in saved if "dot_product_attention_fwd" in d]
     assert len(from_kernel) == 2, saved  # attention output and softmax statistics
-    # still everything `minimal` saves: the named projections
-    for name in ("query_proj", "key_proj", "value_proj", "out_proj", "mlpwi_0", "mlpwi_1", "mlpwo"):
-        assert any(name in d for d in saved), (name, saved)
+    # the named projections, q and k after RoPE instead of before (so the backward does not re-run RoPE)
+    for name in ("query_rope", "key_rope", "value_proj", "out_proj", "mlpwi_0", "mlpwi_1", "mlpwo"):
+        assert any(f"'{name}'" in d for d in saved), (name, saved)
+    for name in ("query_proj", "key_proj", "attn_norm_out", "ff_norm_out"):
+        assert not any(f"'{name}'" in d for d in saved), (name, saved)
 
 
 def test_minimal_recomputes_the_attention_forward():
     saved = _saved("minimal")
     assert not any("dot_product_attention_fwd" in d for d in saved), saved
-    assert any("query_proj" in d for d in saved)
+    assert any("'query_proj'" in d for d in saved) and not any("'query_rope'" in d for d in saved)
 
 
 @pytest.mark.parametrize("name,want", [(ATTENTION_KERNEL_PRIMITIVES[0], True), ("dot_general", False),

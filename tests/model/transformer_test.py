@@ -131,6 +131,29 @@ def test_remat_same_loss_and_grads(model, batch, policy, scan):
     assert float(jnp.abs(nnx.to_pure_dict(g0)["blocks"]["q_proj"]["kernel"]).max()) > 0
 
 
+def _remat_eqns(jaxpr):
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in ("checkpoint", "remat", "remat2"):
+            yield eqn
+        for sub in jax.core.jaxprs_in_params(eqn.params):
+            yield from _remat_eqns(sub)
+
+
+def test_rematerialised_layers_see_weights_already_cast(batch):
+    """fp32 master weights, bf16 compute: the stacks are cast once before the layers, so no weight
+    enters a rematerialised layer in fp32 (else its backward would cast it a second time)."""
+    cfg = CFG.replace(dtype="bfloat16", remat_policy="minimal_with_attention", scan_layers=False)
+    graphdef, params = init(cfg, jax.random.key(0))
+    tokens, valid = batch
+    jaxpr = jax.make_jaxpr(jax.grad(_loss_fn, argnums=1), static_argnums=0)(
+        graphdef, params, tokens, valid, np.roll(tokens, 1, axis=1)).jaxpr
+    eqns = list(_remat_eqns(jaxpr))
+    assert len(eqns) == cfg.n_layers
+    for eqn in eqns:  # one layer's weights: norm scales [D] and kernels [in, out] (cos/sin are [B, L, H])
+        weights = [v.aval for v in eqn.invars if v.aval.ndim in (1, 2) and v.aval.dtype != jnp.bool_]
+        assert len(weights) == 9 and all(a.dtype == jnp.bfloat16 for a in weights), weights
+
+
 def test_project_logits_is_a_slice(model, batch, logits_scan):
     graphdef, params = model
     hidden = _apply(graphdef, params, *batch, return_logits=False, return_hidden=True)
