@@ -151,7 +151,16 @@ def main():
             total_t += dt
             total_tok += sum(args.batch * layouts[o].length for o in sched.at(n))
             total_flops += sum(flops[o] for o in sched.at(n))
+        # what of an update is not gradient work: the apply alone and the zeroing of the sum alone
+        grads, state = zeros(params), [params, opt_state]
+
+        def apply_once():  # params and optimizer state are donated: feed each call's outputs to the next
+            state[0], state[1], m = apply_fn(state[0], state[1], grads, np.int32(1))
+            return m
+        apply_ms = timed(apply_once, 3)
+        zero_ms = timed(lambda: zeros(state[0]), 3)
         emit({**common, "bench": "train_update_mixed", "requests_per_update": 4, "updates": len(times),
+              "apply_ms": 1e3 * statistics.median(apply_ms), "zero_grads_ms": 1e3 * statistics.median(zero_ms),
               "update_ms": 1e3 * total_t / len(times), "tokens_per_s": total_tok / total_t,
               "tflops_per_device": total_flops / total_t / 1e12,
               "mfu": total_flops / total_t / (args.peak_tflops * 1e12), "peak_gib": peak_gib(dev),
