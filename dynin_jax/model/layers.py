@@ -65,7 +65,7 @@ def attention_inputs(x_btd: jax.Array, layer: dict[str, jax.Array], cos_blh: jax
     """Pre-norm and q/k/v projections of one block: (q, k, v), each [B, T, N, H] in x's dtype, with RoPE
     applied to q and k (so k is exactly what a K/V cache stores)."""
     b, l, _ = x_btd.shape
-    h = checkpoint_name(rms_norm(x_btd, layer["attn_norm"], eps), "attn_norm_out")
+    h = rms_norm(x_btd, layer["attn_norm"], eps)
     if "qkv_proj" in layer:  # FUSED_LAYER_PARAMS (decoding): one [D, 3A] GEMM instead of three
         a = n_heads * head_dim
         qkv = _dense(h, layer["qkv_proj"], "qkv_proj")
@@ -88,7 +88,7 @@ def attention_output_and_mlp(x_btd: jax.Array, ctx_btnh: jax.Array, layer: dict[
     x_btd = x_btd + _dense(ctx_btnh.reshape(b, l, n * hd), layer["attn_out"], "out_proj")
     x_btd = constrain(x_btd, ("batch", "length", "embed"))
 
-    h = checkpoint_name(rms_norm(x_btd, layer["ff_norm"], eps), "ff_norm_out")
+    h = rms_norm(x_btd, layer["ff_norm"], eps)
     if "gate_up_proj" in layer:  # FUSED_LAYER_PARAMS: gate and up in one [D, 2F] GEMM
         gu = _dense(h, layer["gate_up_proj"], "mlpwi")
         f = gu.shape[-1] // 2

@@ -47,7 +47,7 @@ def test_minimal_with_attention_saves_the_flash_forward_outputs():
     # the named projections, q and k after RoPE instead of before (so the backward does not re-run RoPE)
     for name in ("query_rope", "key_rope", "value_proj", "out_proj", "mlpwi_0", "mlpwi_1", "mlpwo"):
         assert any(f"'{name}'" in d for d in saved), (name, saved)
-    for name in ("query_proj", "key_proj", "attn_norm_out", "ff_norm_out"):
+    for name in ("query_proj", "key_proj"):
         assert not any(f"'{name}'" in d for d in saved), (name, saved)
 
 

@@ -132,11 +132,16 @@ def test_remat_same_loss_and_grads(model, batch, policy, scan):
 
 
 def _remat_eqns(jaxpr):
+    """The checkpoint equations of a jaxpr, nested ones included (sub-jaxprs found by duck typing, so
+    no jax.core helper is needed)."""
     for eqn in jaxpr.eqns:
         if eqn.primitive.name in ("checkpoint", "remat", "remat2"):
             yield eqn
-        for sub in jax.core.jaxprs_in_params(eqn.params):
-            yield from _remat_eqns(sub)
+        for value in eqn.params.values():
+            for item in value if isinstance(value, (tuple, list)) else (value,):
+                sub = getattr(item, "jaxpr", item)
+                if hasattr(sub, "eqns"):
+                    yield from _remat_eqns(sub)
 
 
 def test_rematerialised_layers_see_weights_already_cast(batch):
