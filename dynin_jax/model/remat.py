@@ -4,8 +4,8 @@ The forward tags activations with `jax.ad_checkpoint.checkpoint_name`:
 `query_proj`, `key_proj`, `value_proj` (q/k/v projections, before RoPE; `qkv_proj` when they are fused),
 `query_rope`, `key_rope` (q and k after RoPE), `context` (attention output, [B, T, N, H]), `out_proj`
 (attention output projection), `mlpwi_0` (gate, ff_proj), `mlpwi_1` (up_proj; `mlpwi` for both fused),
-`mlpwo` (ff_out). A policy decides which of them
-the backward pass keeps instead of recomputing; the layer input is always kept.
+`mlpwo` (ff_out). A policy decides which of them the backward pass keeps instead of recomputing; the
+layer input is always kept.
 
 `minimal_with_attention` keeps q and k after RoPE where `minimal` keeps them before (same bytes; the
 backward of RoPE needs no input, so nothing re-runs RoPE), and also what cuDNN's flash attention returns
