@@ -15,16 +15,20 @@ from dynin_jax.model.transformer import (
     forward_with_context,
     forward_with_kv,
     fuse_projections,
+    head_kernel_slice,
     init,
     init_params,
     param_logical_axes,
+    param_path,
     project_logits,
+    project_with_head,
     without_layer_arrays,
 )
 
 __all__ = [
     "KVCache", "PARAM_PATHS", "PRESETS", "REMAT_POLICIES", "ModelConfig", "Transformer", "abstract_params",
-    "activation_sharding", "apply", "constrain", "count_params", "final_hidden", "forward_into_cache", "forward_with_context",
-    "forward_with_kv", "fuse_projections", "init", "init_params", "logical_to_spec", "param_logical_axes",
-    "project_logits", "take_positions", "without_layer_arrays",
+    "activation_sharding", "apply", "constrain", "count_params", "final_hidden", "forward_into_cache",
+    "forward_with_context", "forward_with_kv", "fuse_projections", "head_kernel_slice", "init", "init_params",
+    "logical_to_spec", "param_logical_axes", "param_path", "project_logits", "project_with_head",
+    "take_positions", "without_layer_arrays",
 ]

@@ -425,7 +425,7 @@ def without_layer_arrays(params: Any) -> Any:
     head stay, and the per-layer weights are not kept twice on the device.
     """
     def drop(path, x):
-        names = _path_str(path).split("/")
+        names = param_path(path).split("/")
         return jnp.zeros(x.shape[:1] + (0,), x.dtype) if names[0] == "blocks" else x
     return jax.tree_util.tree_map_with_path(drop, params)
 
@@ -437,17 +437,28 @@ def _get(params: Any, *path: str) -> jax.Array:
     return node.get_value() if isinstance(node, nnx.Variable) else node
 
 
+def head_kernel_slice(params: Any, vocab_start: int, vocab_stop: int) -> jax.Array:
+    """head/kernel[:, start:stop]: [D, stop-start] in the params' dtype. `params` as in `project_logits`."""
+    kernel = _get(params, "head", "kernel")
+    if not 0 <= vocab_start < vocab_stop <= kernel.shape[-1]:
+        raise ValueError(f"project_logits: need 0 <= vocab_start < vocab_stop <= {kernel.shape[-1]}, "
+                         f"got [{vocab_start}, {vocab_stop})")
+    return kernel[:, vocab_start:vocab_stop]
+
+
+def project_with_head(hidden_btd: jax.Array, kernel_slice: jax.Array) -> jax.Array:
+    """hidden (already ln_f-normalised) @ a slice of head/kernel -> fp32[B, T, slice width], cast as
+    `project_logits` casts (training differentiates w.r.t. the slice alone; see train/step.py)."""
+    return _project(hidden_btd, kernel_slice)
+
+
 def project_logits(params: Any, hidden_btd: jax.Array, vocab_start: int, vocab_stop: int) -> jax.Array:
     """hidden (already ln_f-normalised) @ head/kernel[:, start:stop] -> fp32[B, T, stop-start].
 
     Equals `logits[..., start:stop]` of the full forward (same casting), without [B, T, V].
     `params` is the params state (or its `nnx.to_pure_dict`).
     """
-    kernel = _get(params, "head", "kernel")
-    if not 0 <= vocab_start < vocab_stop <= kernel.shape[-1]:
-        raise ValueError(f"project_logits: need 0 <= vocab_start < vocab_stop <= {kernel.shape[-1]}, "
-                         f"got [{vocab_start}, {vocab_stop})")
-    return _project(hidden_btd, kernel[:, vocab_start:vocab_stop])
+    return _project(hidden_btd, head_kernel_slice(params, vocab_start, vocab_stop))
 
 
 _LOGICAL_AXES: dict[str, tuple[str, ...]] = {
@@ -467,7 +478,8 @@ _LOGICAL_AXES: dict[str, tuple[str, ...]] = {
 PARAM_PATHS: tuple[str, ...] = tuple(_LOGICAL_AXES)
 
 
-def _path_str(path) -> str:
+def param_path(path) -> str:
+    """A jax key path into a params tree -> its name in PARAM_PATHS, e.g. 'blocks/q_proj/kernel'."""
     names = []
     for entry in path:
         name = getattr(entry, "key", getattr(entry, "name", None))
@@ -484,7 +496,7 @@ def param_logical_axes(params: Any) -> Any:
     array replaced by a tuple of logical axis names. Map to PartitionSpecs with e.g.
     `jax.tree.map(lambda ax: logical_to_spec(ax, rules), axes, is_leaf=lambda x: isinstance(x, tuple))`."""
     def axes(path, leaf):
-        key = _path_str(path)
+        key = param_path(path)
         if key not in _LOGICAL_AXES:
             raise ValueError(f"param_logical_axes: unknown parameter path {key!r}; expected one of {PARAM_PATHS}")
         names = _LOGICAL_AXES[key]

@@ -26,11 +26,13 @@ class LossSettings:
 
 
 def request_loss(graphdef, params, batch, key, layout: LayoutSpec, space: TokenSpace,
-                 settings: LossSettings):
+                 settings: LossSettings, head_slice: jax.Array | None = None):
     """Loss of one objective request (paper eq. stage1_loss inner term) and its metrics.
 
     batch: tokens int32[B, L], attn_mask bool[B, L], action_norm f32[B, action_len],
       action_norm_valid bool[B] (False where an example carries no normalized action target).
+    head_slice: head/kernel[:, vs:ve] of the target's vocabulary, to use in place of the one in
+      `params` (then the gradient reaches the head through this argument only).
     Returns (L_MDM + 1[PO] beta L_bin, metrics).
     """
     target = layout.target
@@ -39,7 +41,9 @@ def request_loss(graphdef, params, batch, key, layout: LayoutSpec, space: TokenS
     c = corrupt(key, batch["tokens"], layout, space.mask_id, eps=settings.mask_eps)
     hidden = model_lib.apply(graphdef, params, c.tokens, batch["attn_mask"], return_logits=False,
                              return_hidden=True)
-    logits = model_lib.project_logits(params, hidden[:, sl], vs, ve)
+    if head_slice is None:
+        head_slice = model_lib.head_kernel_slice(params, vs, ve)
+    logits = model_lib.project_with_head(hidden[:, sl], head_slice)
     labels = batch["tokens"][:, sl] - vs
     loss_mask = c.loss_mask[:, sl]
     mdm = mdm_loss(logits, labels, loss_mask, c.rho)
@@ -61,21 +65,34 @@ def make_grad_fn(graphdef, layout: LayoutSpec, space: TokenSpace, settings: Loss
     once per layout. The masking key is fold_in(fold_in(key, micro_step), request), derived on device.
 
     acc is the running gradient sum of the update (params' tree, dtypes and shardings; start it with
-    `zero_grads`) and is donated: the sum is updated in place, so an update holds one gradient-sized
-    buffer, where adding a separate gradient to it would hold two (1b, batch 16: the mixed schedule
-    did not fit an H100 that way).
+    `zero_grads`) and is donated: the sum is updated in place, so an update holds one gradient-sized buffer, where adding a separate
+    gradient to it would hold two (1b, batch 16: the mixed schedule did not fit an H100 that way).
+
+    The loss sees only head/kernel[:, vs:ve] of the target's vocabulary, so the head's gradient is
+    added into that slice of the sum in place instead of padding it to [D, V] and adding the whole
+    matrix (1b: 1.1 GB read and written per request for PO, WM and GP).
 
     With a mesh, calls run inside `activation_sharding` so the model's logical activation
     constraints are placed when the function is traced."""
+    vs, ve = target_vocab_range(layout, space, settings.num_bins)
 
     def fn(params, acc, batch, key, micro_step, request, weight):
         key = jax.random.fold_in(jax.random.fold_in(key, micro_step), request)
 
-        def loss(p):
-            total, metrics = request_loss(graphdef, p, batch, key, layout, space, settings)
+        def loss(p, head_slice):
+            total, metrics = request_loss(graphdef, p, batch, key, layout, space, settings, head_slice)
             return weight * total, metrics
-        (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(params)
-        return jax.tree.map(jnp.add, acc, grads), metrics
+        head_slice = model_lib.head_kernel_slice(params, vs, ve)
+        (_, metrics), (grads, d_head) = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, head_slice)
+        # grads' head leaf is all zeros (the loss never read it): XLA drops it from `acc + grads`
+        total = jax.tree.map(jnp.add, acc, grads)
+
+        def add_head(path, x):
+            if model_lib.param_path(path) != "head/kernel":
+                return x
+            old = jax.lax.slice_in_dim(x, vs, ve, axis=1)
+            return jax.lax.dynamic_update_slice_in_dim(x, old + d_head.astype(x.dtype), vs, axis=1)
+        return jax.tree_util.tree_map_with_path(add_head, total), metrics
 
     kw = {"donate_argnums": 1}
     if param_shardings is not None:

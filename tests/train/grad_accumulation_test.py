@@ -7,7 +7,7 @@ import pytest
 
 from benchmarks.common import layout_for_seq, random_batch
 from dynin_jax import model as model_lib
-from dynin_jax.objectives import Objective, make_layouts
+from dynin_jax.objectives import Objective, make_layouts, target_vocab_range
 from dynin_jax.tokens import TokenSpace
 from dynin_jax.train.step import LossSettings, make_grad_fn, request_loss, zero_grads
 
@@ -58,3 +58,34 @@ def test_sum_over_requests_equals_the_sum_of_their_gradients(setup):
         np.testing.assert_allclose(np.asarray(o), r, rtol=1e-5, atol=1e-6)
         nonzero += int(np.abs(r).max() > 0)
     assert nonzero >= len(jax.tree.leaves(total)) - 1  # the gradients are not trivially zero
+
+
+def test_head_gradient_lands_only_in_the_target_vocabulary_slice(setup):
+    """The loss reads head/kernel[:, vs:ve] alone: outside it the sum's head columns stay as they were,
+    inside they gain the reference gradient."""
+    graphdef, params, layout, batch, fn = setup
+    vs, ve = target_vocab_range(layout, SPACE, SETTINGS.num_bins)
+    assert 0 < vs < ve < SPACE.total  # the slice is a strict part of the head
+    key = jax.random.key(11)
+    start = jax.tree.map(lambda x: jnp.asarray(np.random.default_rng(0).normal(size=x.shape), x.dtype), params)
+    start_head = np.asarray(start["head"]["kernel"].get_value()).copy()
+    out, _ = fn(params, start, batch, key, np.int32(1), np.int32(2), np.float32(1.0))
+    ref_head = np.asarray(reference_grads(graphdef, params, layout, batch, key, 1, 2, 1.0)["head"]["kernel"].get_value())
+    head = np.asarray(out["head"]["kernel"].get_value())
+    np.testing.assert_array_equal(head[:, :vs], start_head[:, :vs])
+    np.testing.assert_array_equal(head[:, ve:], start_head[:, ve:])
+    np.testing.assert_allclose(head[:, vs:ve], start_head[:, vs:ve] + ref_head[:, vs:ve], rtol=1e-5, atol=1e-6)
+    assert np.abs(ref_head[:, vs:ve]).max() > 0 and not ref_head[:, :vs].any() and not ref_head[:, ve:].any()
+
+
+def test_head_sum_is_updated_by_a_slice_write_not_a_full_add(setup):
+    """The head leaf of the new sum comes from a dynamic_update_slice of the donated sum, so XLA
+    writes the target columns in place instead of reading and writing the whole [D, V] matrix."""
+    graphdef, params, layout, batch, fn = setup
+    jaxpr = jax.make_jaxpr(fn)(params, params, batch, jax.random.key(0), np.int32(0), np.int32(0),
+                               np.float32(1.0))
+    inner = jaxpr.jaxpr.eqns[0].params["jaxpr"].jaxpr  # the pjit of the jitted function
+    producers = {v: e for e in inner.eqns for v in e.outvars}
+    paths = [model_lib.param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
+    head_out = inner.outvars[paths.index("head/kernel")]
+    assert producers[head_out].primitive.name == "dynamic_update_slice"
