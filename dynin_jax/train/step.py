@@ -65,8 +65,9 @@ def make_grad_fn(graphdef, layout: LayoutSpec, space: TokenSpace, settings: Loss
     once per layout. The masking key is fold_in(fold_in(key, micro_step), request), derived on device.
 
     acc is the running gradient sum of the update (params' tree, dtypes and shardings; start it with
-    `zero_grads`) and is donated: the sum is updated in place, so an update holds one gradient-sized buffer, where adding a separate
-    gradient to it would hold two (1b, batch 16: the mixed schedule did not fit an H100 that way).
+    `zero_grads`) and is donated: the sum is updated in place, so an update holds one gradient-sized
+    buffer, where adding a separate gradient to it would hold two (1b, batch 16: the mixed schedule
+    did not fit an H100 that way).
 
     The loss sees only head/kernel[:, vs:ve] of the target's vocabulary, so the head's gradient is
     added into that slice of the sum in place instead of padding it to [D, V] and adding the whole
