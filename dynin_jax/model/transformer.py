@@ -116,7 +116,10 @@ class Transformer(nnx.Module):
         return rms_norm(x[:, :length], self.ln_f.scale.get_value(), cfg.rms_eps)
 
 
-CUDNN_SEQ_MULTIPLE = 64  # cuDNN flash attention's backward needs Q/KV lengths divisible by 64
+# cuDNN flash attention's backward rejects odd Q/KV lengths (H100, jax 0.11.2). Padding further, to 64, costs no
+# attention time (a 2012-long layer took as long as a 2048-long one) and keeps B x T rows tile-aligned for the GEMMs:
+# a GP step padded 2011 -> 2012 was no faster than one padded to 2048 (benchmarks/RESULTS.md, fifteenth session).
+CUDNN_SEQ_MULTIPLE = 64
 
 
 def _pad_for_cudnn(cfg: ModelConfig, tokens, attn_mask, positions):
