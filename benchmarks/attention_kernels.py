@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
@@ -26,7 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.common import emit  # noqa: E402
+from benchmarks.common import emit, median_ms  # noqa: E402
 from dynin_jax.model.attention import dot_product_attention  # noqa: E402
 
 
@@ -51,16 +49,6 @@ def make_impl(name: str, batch: int, seq: int, mgpu_blocks: tuple[int, int, int]
         return lambda q, k, v: am.attention(q * jnp.asarray(q.shape[-1] ** -0.5, q.dtype), k, v, config=cfg)
     raise ValueError(f"unknown implementation {name!r}; expected cudnn_lengths, cudnn_unmasked, xla, "
                      "xla_masked or mgpu")
-
-
-def median_ms(fn, args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def main(argv=None):

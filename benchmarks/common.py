@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 
 import numpy as np
 
@@ -53,9 +54,21 @@ def forward_flops(model_cfg, seq: int, target_len: int, vocab_slice: int) -> flo
     return L * per_layer + 2 * target_len * d * vocab_slice
 
 
+def median_ms(fn, args, repeats: int) -> float:
+    """Median wall time (ms) of `fn(*args)` to completion over `repeats` calls, after one untimed call."""
+    import jax
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
 def emit(row: dict) -> None:
     print(json.dumps(row), flush=True)
     sys.stdout.flush()
 
 
-__all__ = ["layout_for_seq", "random_batch", "forward_flops", "emit", "make_layouts", "Objective"]
+__all__ = ["layout_for_seq", "random_batch", "forward_flops", "emit", "median_ms", "make_layouts", "Objective"]

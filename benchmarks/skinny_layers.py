@@ -32,14 +32,13 @@ import json
 import os
 import re
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from benchmarks.common import median_ms  # noqa: E402
 from dynin_jax.model.skinny_matmul import SkinnyBlocks, skinny_matmul  # noqa: E402
 
 MATS = ("q", "k", "v", "o", "gate", "up", "down")
@@ -102,16 +101,6 @@ def in_loop(chain, steps: int):
     def run(ws, h):
         return jax.lax.fori_loop(0, steps, lambda i, c: chain(ws, c), h)
     return run
-
-
-def timed(fn, args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)) * 1e3
 
 
 def hlo_copies(compiled) -> int:
@@ -181,7 +170,7 @@ def main(argv=None) -> None:
                 print(json.dumps({"kind": "gemm_chain", "variant": name, "blocks": blocks and blocks.tag(),
                                   "error": f"{type(e).__name__}: {str(e)[:300]}"}), flush=True)
                 continue
-            ms = timed(compiled, (ws, h), args.repeats) / per
+            ms = median_ms(compiled, (ws, h), args.repeats) / per
             print(json.dumps({"kind": "gemm_chain", "variant": name, "blocks": blocks and blocks.tag(),
                               "ms_per_step": ms,
                               "achieved_gbs": wbytes / (ms / 1e3) / 1e9, "hlo_copies": hlo_copies(compiled)}),
