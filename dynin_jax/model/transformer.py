@@ -444,8 +444,8 @@ def head_kernel_slice(params: Any, vocab_start: int, vocab_stop: int) -> jax.Arr
     """head/kernel[:, start:stop]: [D, stop-start] in the params' dtype. `params` as in `project_logits`."""
     kernel = _get(params, "head", "kernel")
     if not 0 <= vocab_start < vocab_stop <= kernel.shape[-1]:
-        raise ValueError(f"project_logits: need 0 <= vocab_start < vocab_stop <= {kernel.shape[-1]}, "
-                         f"got [{vocab_start}, {vocab_stop})")
+        raise ValueError(f"head/kernel slice [{vocab_start}, {vocab_stop}): need 0 <= vocab_start < vocab_stop <= "
+                         f"{kernel.shape[-1]} (the vocabulary size)")
     return kernel[:, vocab_start:vocab_stop]
 
 
