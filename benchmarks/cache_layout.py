@@ -27,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from benchmarks.skinny_layers import timed  # noqa: E402
+from benchmarks.common import median_ms  # noqa: E402
 from dynin_jax.model.attention import attention_with_context  # noqa: E402
 
 
@@ -85,7 +85,7 @@ def main(argv=None) -> None:
     for name, (fn, a) in runs.items():
         compiled = jax.jit(fn).lower(*a).compile()
         outs[name] = np.asarray(jax.block_until_ready(compiled(*a)), np.float32)
-        print(json.dumps({"kind": "cache_layout", "layout": name, "ms": timed(compiled, a, args.repeats),
+        print(json.dumps({"kind": "cache_layout", "layout": name, "ms": median_ms(compiled, a, args.repeats),
                           "cache_transposes": cache_transposes(compiled, b * c * n * h)}), flush=True)
     a, b_ = outs.values()
     err = float(np.max(np.abs(a - b_)))
