@@ -32,7 +32,7 @@ from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, tar
 from dynin_jax.tokens import TokenSpace  # noqa: E402
 from dynin_jax.train.config import OptimSection  # noqa: E402
 from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer  # noqa: E402
-from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, zero_grads  # noqa: E402
+from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, without_full_attn_mask, zero_grads  # noqa: E402
 
 
 def timed(fn, iters: int) -> list[float]:
@@ -91,7 +91,8 @@ def main():
         layout = layouts[obj]
         vs, ve = target_vocab_range(layout, space, num_bins)
         grad_fns[obj] = make_grad_fn(graphdef, layout, space, settings)
-        batches[obj] = jax.device_put(random_batch(obj, layouts, lcfg, space, num_bins, args.batch, seed=int(obj == Objective.WM)))
+        host = random_batch(obj, layouts, lcfg, space, num_bins, args.batch, seed=int(obj == Objective.WM))
+        batches[obj] = jax.device_put(without_full_attn_mask(host))  # as the train loop feeds it
         flops[obj] = 3 * args.batch * forward_flops(mcfg, layout.length, layout.target.length, ve - vs)
 
     wanted = args.objectives.split(",")

@@ -26,7 +26,7 @@ from dynin_jax.train.config import TrainConfig
 from dynin_jax.train.data_feed import BatchFeed, build_feed
 from dynin_jax.train.metrics import MetricsWriter
 from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer
-from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, zero_grads
+from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, without_full_attn_mask, zero_grads
 
 log = logging.getLogger("dynin_jax.train")
 BATCH_KEYS = ("tokens", "attn_mask", "action_norm", "action_norm_valid")  # what the grad fns read
@@ -151,7 +151,8 @@ class Trainer:
             micro_steps.append([])
             for r, obj in enumerate(requests):
                 host = self.feed.batch(obj, n, r)
-                batch = sh.shard_batch({k: host[k] for k in BATCH_KEYS}, self.mesh)
+                host = without_full_attn_mask({k: host[k] for k in BATCH_KEYS})
+                batch = sh.shard_batch(host, self.mesh)
                 weight = np.float32(cfg.objectives.lambda_of(obj) / len(requests) / accum)
                 grads, m = self.grad_fns[obj](state.params, grads, batch, self.base_key, np.int32(n),
                                               np.int32(r), weight)

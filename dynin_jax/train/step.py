@@ -9,6 +9,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from dynin_jax import model as model_lib
@@ -29,7 +30,8 @@ def request_loss(graphdef, params, batch, key, layout: LayoutSpec, space: TokenS
                  settings: LossSettings, head_slice: jax.Array | None = None):
     """Loss of one objective request (paper eq. stage1_loss inner term) and its metrics.
 
-    batch: tokens int32[B, L], attn_mask bool[B, L], action_norm f32[B, action_len],
+    batch: tokens int32[B, L], attn_mask bool[B, L] (absent: every position attended, see
+      `without_full_attn_mask`), action_norm f32[B, action_len],
       action_norm_valid bool[B] (False where an example carries no normalized action target).
     head_slice: head/kernel[:, vs:ve] of the target's vocabulary, to use in place of the one in
       `params` (then the gradient reaches the head through this argument only).
@@ -39,7 +41,7 @@ def request_loss(graphdef, params, batch, key, layout: LayoutSpec, space: TokenS
     sl = slice(target.start, target.start + target.length)
     vs, ve = target_vocab_range(layout, space, settings.num_bins)
     c = corrupt(key, batch["tokens"], layout, space.mask_id, eps=settings.mask_eps)
-    hidden = model_lib.apply(graphdef, params, c.tokens, batch["attn_mask"], return_logits=False,
+    hidden = model_lib.apply(graphdef, params, c.tokens, batch.get("attn_mask"), return_logits=False,
                              return_hidden=True)
     if head_slice is None:
         head_slice = model_lib.head_kernel_slice(params, vs, ve)
@@ -57,6 +59,29 @@ def request_loss(graphdef, params, batch, key, layout: LayoutSpec, space: TokenS
         total = total + settings.bin_mae_beta * bin_mae
     metrics["loss"] = total
     return total, metrics
+
+
+def without_full_attn_mask(batch: dict[str, np.ndarray],
+                           all_processes: Callable[[bool], bool] | None = None) -> dict[str, np.ndarray]:
+    """The host batch without its `attn_mask` where that mask is all True (nothing padded or hidden),
+    else the batch as it is. The model then runs attention with no mask at all, which on cuDNN is the
+    unmasked kernel instead of the PADDING one (see benchmarks/RESULTS.md); the grad fns compile once
+    per batch structure. Every process of a multi-process run must make the same choice (they run one
+    program): `all_processes(local) -> global` combines the local answers (default: all of
+    `process_allgather` when there is more than one process)."""
+    if "attn_mask" not in batch:
+        return batch
+    full = bool(np.all(batch["attn_mask"]))
+    if all_processes is None and jax.process_count() > 1:
+        all_processes = _all_processes_agree
+    if all_processes is not None:
+        full = bool(all_processes(full))
+    return {k: v for k, v in batch.items() if k != "attn_mask"} if full else batch
+
+
+def _all_processes_agree(local: bool) -> bool:
+    from jax.experimental import multihost_utils
+    return bool(np.all(multihost_utils.process_allgather(np.asarray(local))))
 
 
 def make_grad_fn(graphdef, layout: LayoutSpec, space: TokenSpace, settings: LossSettings,

@@ -9,7 +9,7 @@ from benchmarks.common import layout_for_seq, random_batch
 from dynin_jax import model as model_lib
 from dynin_jax.objectives import Objective, make_layouts, target_vocab_range
 from dynin_jax.tokens import TokenSpace
-from dynin_jax.train.step import LossSettings, make_grad_fn, request_loss, zero_grads
+from dynin_jax.train.step import LossSettings, make_grad_fn, request_loss, without_full_attn_mask, zero_grads
 
 SPACE = TokenSpace.tiny()
 SETTINGS = LossSettings(num_bins=16, bin_mae_beta=0.2, mask_eps=1e-3)
@@ -89,3 +89,28 @@ def test_head_sum_is_updated_by_a_slice_write_not_a_full_add(setup):
     paths = [model_lib.param_path(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
     head_out = inner.outvars[paths.index("head/kernel")]
     assert producers[head_out].primitive.name == "dynamic_update_slice"
+
+
+def test_a_batch_without_attn_mask_is_attended_everywhere(setup):
+    graphdef, params, layout, batch, fn = setup
+    assert batch["attn_mask"].all()
+    key = jax.random.key(13)
+    args = (key, np.int32(0), np.int32(0), np.float32(1.0))
+    with_mask, m1 = fn(params, zero_grads()(params), batch, *args)
+    without, m2 = fn(params, zero_grads()(params), without_full_attn_mask(batch), *args)
+    np.testing.assert_allclose(float(m1["loss"]), float(m2["loss"]), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(with_mask), jax.tree.leaves(without)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+
+def test_the_mask_is_dropped_only_when_every_process_has_it_all_true(setup):
+    batch = setup[3]
+    assert "attn_mask" not in without_full_attn_mask(batch)
+    assert set(without_full_attn_mask(batch)) == set(batch) - {"attn_mask"}
+    hidden = dict(batch, attn_mask=batch["attn_mask"].copy())
+    hidden["attn_mask"][1, -3:] = False
+    assert without_full_attn_mask(hidden) is hidden
+    seen = []
+    agree_no = lambda local: seen.append(local) or False  # noqa: E731  (another process has a hidden span)
+    assert without_full_attn_mask(batch, agree_no) is batch and seen == [True]
+    assert "attn_mask" not in without_full_attn_mask(batch, lambda local: local)
