@@ -116,14 +116,14 @@ class Transformer(nnx.Module):
         return rms_norm(x[:, :length], self.ln_f.scale.get_value(), cfg.rms_eps)
 
 
-# cuDNN flash attention's backward rejects odd Q/KV lengths (H100, jax 0.11.2). Padding further, to 64, costs no
-# attention time (a 2012-long layer took as long as a 2048-long one) and keeps B x T rows tile-aligned for the GEMMs:
-# a GP step padded 2011 -> 2012 was no faster than one padded to 2048 (benchmarks/RESULTS.md, fifteenth session).
-CUDNN_SEQ_MULTIPLE = 64
+# cuDNN flash attention's backward rejects odd Q/KV lengths (H100, jax 0.11.2). A multiple of 8 keeps the GEMM rows
+# aligned: a 1b GP step padded 2011 -> 2016 took 403.6 ms against 408.2 ms padded to 2048, on one H100 in one call
+# (benchmarks/RESULTS.md, sixteenth session).
+CUDNN_SEQ_MULTIPLE = 8
 
 
 def _pad_for_cudnn(cfg: ModelConfig, tokens, attn_mask, positions):
-    """Right-pad to a multiple of 64 for cuDNN (pads are excluded through the sequence lengths, so
+    """Right-pad to a multiple of CUDNN_SEQ_MULTIPLE for cuDNN (pads are excluded as keys, so
     valid rows are unchanged); other kernels get the inputs back as they are."""
     length = tokens.shape[1]
     pad = -length % CUDNN_SEQ_MULTIPLE if cfg.attention_impl == "cudnn" else 0

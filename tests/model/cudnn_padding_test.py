@@ -14,7 +14,10 @@ def test_pad_shapes_mask_and_invariance():
     tokens = jax.random.randint(jax.random.key(0), (2, 35), 0, 300)
     pos = jnp.broadcast_to(jnp.arange(35), (2, 35))
     t, m, p = _pad_for_cudnn(cudnn_cfg, tokens, None, pos)
-    assert t.shape == (2, CUDNN_SEQ_MULTIPLE) and m.shape == t.shape and p.shape == t.shape
+    assert CUDNN_SEQ_MULTIPLE % 2 == 0  # cuDNN's flash backward rejects odd lengths
+    width = t.shape[1]
+    assert width % CUDNN_SEQ_MULTIPLE == 0 and 35 < width < 35 + CUDNN_SEQ_MULTIPLE
+    assert t.shape == (2, width) and m.shape == t.shape and p.shape == t.shape
     assert bool(m[:, :35].all()) and not bool(m[:, 35:].any())
     np.testing.assert_array_equal(np.asarray(p[:, 35:]), 34)
     same = _pad_for_cudnn(cfg, tokens, None, pos)
