@@ -15,9 +15,11 @@ def dot_product_attention(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Arra
       q_btnh: [B, T, N, H] queries (RoPE applied); k_bsnh, v_bsnh: [B, S, N, H].
       valid_mask_bl: bool[B, L] (T == S == L) with True on real tokens, or None (all valid).
       impl: "xla": any mask; pad keys get no weight and pad query rows come out 0.
-        "cudnn": GPU fused kernel, bf16/fp16 only. Padding is passed as sequence lengths
+        "cudnn": GPU fused kernel, bf16/fp16 only. Padding is passed as key sequence lengths
         (`valid_mask.sum(-1)`), so the valid tokens of each row MUST be a left-aligned prefix
-        (right padding); a mask with holes is silently treated as its count. Pad query rows are 0.
+        (right padding); a mask with holes is silently treated as its count. Pad query rows are
+        attended over the valid keys like any other row (not zeroed: no valid row reads them, and
+        masking the queries as well made padded 1b GP and TU steps 0.9 and 0.4 % slower on an H100).
 
     Returns:
       [B, T, N, H] in the dtype of q.
@@ -28,9 +30,8 @@ def dot_product_attention(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Arra
         lengths = None
         if valid_mask_bl is not None:
             lengths = jnp.sum(valid_mask_bl, axis=-1, dtype=jnp.int32)
-        return jax.nn.dot_product_attention(
-            q_btnh, k_bsnh, v_bsnh, scale=scale, query_seq_lengths=lengths,
-            key_value_seq_lengths=lengths, implementation="cudnn")
+        return jax.nn.dot_product_attention(q_btnh, k_bsnh, v_bsnh, scale=scale, key_value_seq_lengths=lengths,
+                                            implementation="cudnn")
     if impl != "xla":
         raise ValueError(f"attention impl={impl!r} must be 'xla' or 'cudnn'")
     # A key mask [B,1,1,S] plus zeroed pad query rows equals the upstream outer-product mask

@@ -36,20 +36,48 @@ def test_unknown_impl():
         dot_product_attention(q, k, v, None, "flash")
 
 
+def test_cudnn_path_passes_key_lengths_only(monkeypatch):
+    """The cuDNN call gets each row's valid count as key lengths and no query lengths (pad query rows are
+    attended, not masked: no valid row reads them); without a mask it gets neither (the unmasked kernel)."""
+    seen = []
+
+    def fake(q, k, v, **kw):
+        seen.append(kw)
+        return q
+    monkeypatch.setattr(jax.nn, "dot_product_attention", fake)
+    q, k, v = _qkv(jax.random.key(3), b=3, t=8, n=2, h=4)
+    valid = np.ones((3, 8), bool)
+    valid[1, 5:] = False
+    valid[2, 1:] = False
+    dot_product_attention(q, k, v, jnp.asarray(valid), "cudnn")
+    dot_product_attention(q, k, v, None, "cudnn")
+    masked, unmasked = seen
+    np.testing.assert_array_equal(np.asarray(masked["key_value_seq_lengths"]), [8, 5, 1])
+    assert masked.get("query_seq_lengths") is None and masked["implementation"] == "cudnn"
+    assert masked["scale"] == pytest.approx(0.5)
+    assert unmasked.get("key_value_seq_lengths") is None and unmasked.get("query_seq_lengths") is None
+
+
 @pytest.mark.skipif(jax.default_backend() != "gpu", reason="cuDNN attention needs a GPU")
 def test_cudnn_right_padding_matches_xla():
     q, k, v = _qkv(jax.random.key(2), b=2, t=64, n=4, h=64, dtype=jnp.bfloat16)
     valid = np.ones((2, 64), bool)
     valid[1, 40:] = False
     valid = jnp.asarray(valid)
+    vm = np.asarray(valid)
     ref = dot_product_attention(q, k, v, valid, "xla").astype(jnp.float32)
     out = dot_product_attention(q, k, v, valid, "cudnn").astype(jnp.float32)
     # bf16 outputs: one bf16 ulp at |x| ~ 4-8 is 0.03, so the bound is relative as well as absolute
-    np.testing.assert_allclose(np.asarray(out)[np.asarray(valid)], np.asarray(ref)[np.asarray(valid)], rtol=1e-2, atol=3e-2)
-    assert (np.asarray(out)[~np.asarray(valid)] == 0).all()
+    np.testing.assert_allclose(np.asarray(out)[vm], np.asarray(ref)[vm], rtol=1e-2, atol=3e-2)
+    # pad query rows attend over the valid keys: the unmasked attention of those rows over the first 40 keys
+    pad_ref = dot_product_attention(q[1:, 40:], k[1:, :40], v[1:, :40], None, "xla").astype(jnp.float32)
+    np.testing.assert_allclose(np.asarray(out)[1, 40:], np.asarray(pad_ref)[0], rtol=1e-2, atol=3e-2)
 
-    def loss(impl):
-        return lambda q, k, v: jnp.sum(dot_product_attention(q, k, v, valid, impl).astype(jnp.float32) ** 2)
+    def loss(impl):  # over the valid rows only, as the model's losses read them
+        def f(q, k, v):
+            out = dot_product_attention(q, k, v, valid, impl).astype(jnp.float32)
+            return jnp.sum(jnp.where(valid[:, :, None, None], out, 0) ** 2)
+        return f
     g_ref = jax.grad(loss("xla"), argnums=(0, 1, 2))(q, k, v)
     g = jax.grad(loss("cudnn"), argnums=(0, 1, 2))(q, k, v)
     for a, b in zip(g, g_ref):
