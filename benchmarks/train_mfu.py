@@ -32,7 +32,8 @@ from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, tar
 from dynin_jax.tokens import TokenSpace  # noqa: E402
 from dynin_jax.train.config import OptimSection  # noqa: E402
 from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer  # noqa: E402
-from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, without_full_attn_mask, zero_grads  # noqa: E402
+from dynin_jax.train.step import (LossSettings, make_apply_fn, make_grad_fn, without_full_attn_mask,  # noqa: E402
+                                  zero_grads)
 
 
 def timed(fn, iters: int) -> list[float]:
