@@ -4,7 +4,8 @@
   python benchmarks/attention_kernels.py --impls xla,xla_masked --batch 1 --seq 128 --heads 2   # CPU smoke
 
 Implementations (what the model's `dot_product_attention` runs, plus one outside kernel):
-  cudnn_lengths   cuDNN with every row's length passed (the PADDING mask; what a batch with `attn_mask` gets)
+  cudnn_lengths   cuDNN with every row's length passed as key lengths (the PADDING mask; what a batch with
+                  `attn_mask` gets; before 7f260ae query lengths were passed as well)
   cudnn_unmasked  cuDNN with no mask (what `attn_mask=None` gets)
   xla, xla_masked XLA without / with an all-True mask
   mgpu            Pallas Mosaic-GPU flash attention (Hopper; no mask support), block sizes from --mgpu-blocks
