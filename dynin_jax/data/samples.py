@@ -76,14 +76,26 @@ class ExampleSampler:
         return (tokenize_with_stats(chunk, st, self.num_bins, self.space),
                 normalize_with_stats(chunk, st).reshape(-1).astype(np.float32))
 
-    def sample(self, objective: str, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def draw(self, objective: str, rng: np.random.Generator) -> tuple[int, int]:
+        """(episode, start t) of one example: episode uniform, then t uniform over the chunk starts (PO/WM;
+        t = 0 for GP/TU). `sample` is `example(objective, *draw(objective, rng))`."""
         if objective not in OBJECTIVES:
             raise ValueError(f"unknown objective {objective!r}; expected one of {OBJECTIVES}")
-        ep = self.episodes[int(rng.integers(len(self.episodes)))]
+        e = int(rng.integers(len(self.episodes)))
+        if objective not in ("po", "wm"):
+            return e, 0
+        return e, int(rng.integers(self.num_starts(e)))
+
+    def num_starts(self, episode: int) -> int:
+        """Chunk starts t of PO/WM examples in an episode: 0 .. T - H."""
+        return self.episodes[episode].actions.shape[0] - self.horizon + 1
+
+    def example(self, objective: str, episode: int, t: int = 0) -> dict[str, np.ndarray]:
+        """The example of (episode, t): see the module docstring of objectives.serialize for its keys."""
+        ep = self.episodes[episode]
         steps = ep.actions.shape[0]
         out = {"instruction": ep.instruction}
         if objective in ("po", "wm"):
-            t = int(rng.integers(steps - self.horizon + 1))
             out["image"] = ep.image_tokens[t]
             out["actions"], out["action_norm"] = self._chunk(ep, t)
             if objective == "wm":
@@ -93,9 +105,16 @@ class ExampleSampler:
             out["image"] = ep.image_tokens[0]
             out["goal_image"] = ep.image_tokens[-1]
         else:  # tu: frames spread over the episode, first and last included
-            idx = np.linspace(0, steps, self.tu_frames).round().astype(int)
-            out["frames"] = ep.image_tokens[idx]
+            out["frames"] = ep.image_tokens[tu_frame_steps(steps, self.tu_frames)]
         return out
+
+    def sample(self, objective: str, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        return self.example(objective, *self.draw(objective, rng))
+
+
+def tu_frame_steps(steps: int, frames: int) -> np.ndarray:
+    """int[frames]: Task Understanding's frame indices over an episode of `steps` transitions (first and last)."""
+    return np.linspace(0, steps, frames).round().astype(int)
 
 
 def compute_action_stats(episodes: Sequence[Episode], *, gripper_dims=(6,)) -> dict[str, ActionStats]:

@@ -104,10 +104,15 @@ class DataSection:
     action_dim: int = 7
     batch_size: int = 8             # examples per objective request (global, over all devices)
     seed: int = 0
+    # "host": batches serialized on the host per request; "device": every example serialized once and kept in
+    # accelerator memory, batches gathered there (small datasets: train/device_feed.py)
+    feed: str = "host"
 
     def __post_init__(self):
         if self.source not in ("synthetic", "mcap"):
             raise ValueError(f"data.source={self.source!r}; expected 'synthetic' or 'mcap'")
+        if self.feed not in ("host", "device"):
+            raise ValueError(f"data.feed={self.feed!r}; expected 'host' or 'device'")
         if self.batch_size < 1:
             raise ValueError(f"data.batch_size={self.batch_size} must be >= 1")
 

@@ -24,7 +24,9 @@ from typing import TYPE_CHECKING
 import jax
 import numpy as np
 
+from dynin_jax.data.sample_bank import SampleBank
 from dynin_jax.data.samples import ExampleSampler, compute_action_stats, tokenize_episode
+from dynin_jax.data.shard_episodes import load_tokenized_episodes
 from dynin_jax.data.synthetic import generate_dataset
 from dynin_jax.objectives import LayoutSpec, Objective, ObjectiveSchedule, collate, serialize
 from dynin_jax.tokenizers.action import ActionStats
@@ -32,6 +34,7 @@ from dynin_jax.tokenizers.text import load_text_tokenizer
 from dynin_jax.tokenizers.vision import ColorGridTokenizer
 from dynin_jax.tokens import TokenSpace
 from dynin_jax.train.config import TrainConfig
+from dynin_jax.train.device_feed import DeviceFeed
 
 if TYPE_CHECKING:  # the shard pipeline (mcap, grain) is imported only when data.source='mcap'
     from dynin_jax.data.pipeline import ShardPipeline
@@ -122,7 +125,15 @@ class GoalDropoutFeed:
         return getattr(self.feed, name)
 
 
-def build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchFeed:
+def build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec], mesh=None):
+    """The run's feed: host-serialized batches (data.feed='host'), or every example in accelerator memory
+    (data.feed='device', `DeviceFeed`: needs the mesh)."""
+    if cfg.data.feed == "device":
+        if mesh is None:
+            raise ValueError("data.feed='device' needs the trainer's mesh")
+        bank = SampleBank.build(in_memory_sampler(cfg), layouts)
+        return DeviceFeed(bank, layouts, mesh, global_batch=cfg.data.batch_size, seed=cfg.data.seed,
+                          goal_dropout=cfg.objectives.po_goal_dropout if Objective.PO in layouts else 0.0)
     feed = _build_feed(cfg, layouts)
     rate = cfg.objectives.po_goal_dropout
     if rate > 0 and Objective.PO in layouts:
@@ -130,19 +141,34 @@ def build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchF
     return feed
 
 
-def _build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchFeed:
+def in_memory_sampler(cfg: TrainConfig) -> ExampleSampler:
+    """Every episode of the configured source, tokenized, behind an ExampleSampler (synthetic episodes, or
+    all episodes of the MCAP shards under data.path)."""
     space = cfg.token_space()
     d = cfg.data
-    if d.source == "mcap":
-        return build_shard_feed(cfg, layouts)
-    episodes = generate_dataset(d.seed, d.num_episodes, image_size=d.image_size,
-                                num_steps=d.episode_steps)
-    encode_images, _ = vision_encoder(cfg, space)
     text = load_text_tokenizer(d.text_tokenizer, space)
-    tokenized = [tokenize_episode(ep, encode_images, text.encode) for ep in episodes]
-    sampler = ExampleSampler(tokenized, compute_action_stats(episodes), space, cfg.tokens.num_bins,
-                             d.action_horizon, cfg.layout.tu_frames)
-    return BatchFeed(sampler, layouts, space, d.batch_size, d.seed)
+    if d.source == "mcap":
+        if not os.path.isdir(d.path):
+            raise FileNotFoundError(f"data.path={d.path!r} does not exist (convert OXE with "
+                                    "python -m dynin_jax.data.convert --out DIR)")
+        opts = pipeline_options(d.path)
+        encode_images, _ = vision_encoder(cfg, space, cameras=len(opts["cameras"]))
+        tokenized, stats = load_tokenized_episodes(
+            d.path, opts["mixture"], encode_images=encode_images, encode_text=text.encode, image_size=d.image_size,
+            cameras=tuple(opts["cameras"]), max_instruction_tokens=cfg.layout.instruction_len - 2,
+            threads=max(int(opts["threads"]), 1))
+    else:
+        episodes = generate_dataset(d.seed, d.num_episodes, image_size=d.image_size, num_steps=d.episode_steps)
+        encode_images, _ = vision_encoder(cfg, space)
+        tokenized = [tokenize_episode(ep, encode_images, text.encode) for ep in episodes]
+        stats = compute_action_stats(episodes)
+    return ExampleSampler(tokenized, stats, space, cfg.tokens.num_bins, d.action_horizon, cfg.layout.tu_frames)
+
+
+def _build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchFeed:
+    if cfg.data.source == "mcap":
+        return build_shard_feed(cfg, layouts)
+    return BatchFeed(in_memory_sampler(cfg), layouts, cfg.token_space(), cfg.data.batch_size, cfg.data.seed)
 
 
 # ---- MCAP shards through the Grain pipeline -------------------------------------------------------

@@ -24,6 +24,7 @@ from dynin_jax.train import sharding as sh
 from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, policy_meta, resolve_weights_path
 from dynin_jax.train.config import TrainConfig
 from dynin_jax.train.data_feed import BatchFeed, build_feed
+from dynin_jax.train.device_feed import DeviceFeed
 from dynin_jax.train.metrics import MetricsWriter
 from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer
 from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, without_full_attn_mask, zero_grads
@@ -79,13 +80,13 @@ class Trainer:
                                       offload_opt_state=offload)
         self.base_key = jax.random.key(cfg.run.seed + 1)
         self.ckpt = Checkpointer(os.path.join(self.workdir, "checkpoints"), keep=cfg.run.keep)
-        self._feed: BatchFeed | None = None
+        self._feed: BatchFeed | DeviceFeed | None = None
 
     # ---- state ---------------------------------------------------------------------------------
     @property
-    def feed(self) -> BatchFeed:
+    def feed(self) -> BatchFeed | DeviceFeed:
         if self._feed is None:
-            self._feed = build_feed(self.cfg, self.layouts)
+            self._feed = build_feed(self.cfg, self.layouts, self.mesh)
         return self._feed
 
     def init_state(self, key: jax.Array) -> TrainState:
@@ -138,6 +139,14 @@ class Trainer:
         self.ckpt.save(state.step, state.params, state.opt_state, self.meta(state))
 
     # ---- one optimizer update ------------------------------------------------------------------
+    def device_batch(self, obj: Objective, micro_step: int, request: int) -> dict[str, jax.Array]:
+        """Request `request` of micro-step `micro_step` as sharded device arrays (BATCH_KEYS; no attn_mask
+        where nothing is padded or hidden)."""
+        if isinstance(self.feed, DeviceFeed):
+            return self.feed.batch(obj, micro_step, request)
+        host = self.feed.batch(obj, micro_step, request)
+        return sh.shard_batch(without_full_attn_mask({k: host[k] for k in BATCH_KEYS}), self.mesh)
+
     def train_step(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
         """One optimizer update. Metrics: per objective the mean over its requests, plus grad_norm, lr."""
         cfg = self.cfg
@@ -150,9 +159,7 @@ class Trainer:
             requests = self.schedule.at(n)
             micro_steps.append([])
             for r, obj in enumerate(requests):
-                host = self.feed.batch(obj, n, r)
-                host = without_full_attn_mask({k: host[k] for k in BATCH_KEYS})
-                batch = sh.shard_batch(host, self.mesh)
+                batch = self.device_batch(obj, n, r)
                 weight = np.float32(cfg.objectives.lambda_of(obj) / len(requests) / accum)
                 grads, m = self.grad_fns[obj](state.params, grads, batch, self.base_key, np.int32(n),
                                               np.int32(r), weight)

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.experimental import multihost_utils
 
 from dynin_jax import model as model_lib
 from dynin_jax.model.partitioning import activation_sharding
@@ -73,14 +74,14 @@ def without_full_attn_mask(batch: dict[str, np.ndarray],
         return batch
     full = bool(np.all(batch["attn_mask"]))
     if all_processes is None and jax.process_count() > 1:
-        all_processes = _all_processes_agree
+        all_processes = all_processes_agree
     if all_processes is not None:
         full = bool(all_processes(full))
     return {k: v for k, v in batch.items() if k != "attn_mask"} if full else batch
 
 
-def _all_processes_agree(local: bool) -> bool:
-    from jax.experimental import multihost_utils
+def all_processes_agree(local: bool) -> bool:
+    """True where `local` is True on every process (one host all-gather)."""
     return bool(np.all(multihost_utils.process_allgather(np.asarray(local))))
 
 
