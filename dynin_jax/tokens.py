@@ -8,7 +8,9 @@ Layout (default, Dynin-Omni compatible, total 139520):
     action (B_A <= 256)      138752 .. 139007      256
     sensor blocks (2 x 256)  139008 .. 139519      512
 
-Special and robot control ids live inside the text block (LLaDA reserved slots). Nothing else in
+`TokenSpace.compact()` (9344 ids: bytes + specials, 8192 image codes, actions, sensors) serves runs from
+scratch, `tiny()` the CPU tests. Special and robot control ids live inside the text block (LLaDA reserved
+slots in the default space). Nothing else in
 the package hard-codes an id: everything asks a `TokenSpace`.
 """
 
@@ -104,8 +106,19 @@ class TokenSpace:
                    pad_id=257, soi_id=258, eoi_id=259, control_start=264, name="tiny")
 
     @classmethod
+    def compact(cls, *, vision_size: int = 8192, action_size: int = 256,
+                sensor_block_sizes=(256, 256)) -> "TokenSpace":
+        """For runs that start from scratch (the LIBERO recipe): byte-level text with the tiny space's
+        specials, a full 13-bit LFQ codebook, no speech block. 9344 ids instead of 139520, so a `small`
+        model's embedding and head shrink from 214M to 14M parameters. Upstream (Dynin-Omni / LLaDA)
+        weights need `dynin_omni`."""
+        return cls(text_size=384, vision_size=vision_size, speech_size=0, action_size=action_size,
+                   sensor_block_sizes=tuple(sensor_block_sizes), mask_id=260, bos_id=256, eos_id=257,
+                   pad_id=257, soi_id=258, eoi_id=259, control_start=264, name="compact")
+
+    @classmethod
     def by_name(cls, name: str, **kw) -> "TokenSpace":
-        makers = {"dynin_omni": cls.dynin_omni, "tiny": cls.tiny}
+        makers = {"dynin_omni": cls.dynin_omni, "tiny": cls.tiny, "compact": cls.compact}
         if name not in makers:
             raise ValueError(f"unknown token space {name!r}; expected one of {sorted(makers)}")
         return makers[name](**kw)

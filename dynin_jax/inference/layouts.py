@@ -3,8 +3,8 @@
 A training `LayoutSpec` has exactly one target. Inference also needs the composite layout of joint
 action / next-state denoising (paper eq. joint_inference), which this module defines:
 
-    JOINT  <|po|> <|wm|> <|soi|> V_t <|eoi|> | BOS instr EOS pad.. | [<|meta|> metadata]
-           | <|soact|> A* <|eoact|> | <|soi|> V_{t+1}* <|eoi|> | [<|soi|> V_goal <|eoi|>] | [sensors]
+    JOINT  <|po|> <|wm|> <|soi|> V_t <|eoi|> | BOS instr EOS pad.. | [<|meta|> metadata] | [sensors]
+           | <|soact|> A* <|eoact|> | <|soi|> V_{t+1}* <|eoi|> | [<|soi|> V_goal <|eoi|>]
 
 It keeps both trained objective markers (Policy first, then World Modeling), the Policy context in
 the Policy order, and puts the next-state span right after the action span, as in the World
@@ -116,16 +116,16 @@ def joint_layout(cfg: LayoutConfig, *, goal: bool) -> DecodeLayout:
     if cfg.metadata_len:
         add("metadata_meta", Modality.TEXT, 1, "fixed", "meta")
         add("metadata", Modality.TEXT, cfg.metadata_len - 1, "context")
+    for m, n in enumerate(cfg.sensor_lens):
+        add(f"sensor{m}_sosen", Modality.TEXT, 1, "fixed", "sosen")
+        add(f"sensor{m}", Modality.SENSOR + m, n, "context")
+        add(f"sensor{m}_eosen", Modality.TEXT, 1, "fixed", "eosen")
     add("action_soact", Modality.TEXT, 1, "fixed", "soact")
     add("action", Modality.ACTION, cfg.action_len, "target")
     add("action_eoact", Modality.TEXT, 1, "fixed", "eoact")
     image("next_image", "target")
     if goal:
         image("goal_image", "context")
-    for m, n in enumerate(cfg.sensor_lens):
-        add(f"sensor{m}_sosen", Modality.TEXT, 1, "fixed", "sosen")
-        add(f"sensor{m}", Modality.SENSOR + m, n, "context")
-        add(f"sensor{m}_eosen", Modality.TEXT, 1, "fixed", "eosen")
     spans_t = tuple(spans)
     return DecodeLayout("joint_goal" if goal else "joint", spans_t, pos,
                         tuple(s for s in spans_t if s.role == "target"))

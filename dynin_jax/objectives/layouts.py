@@ -2,10 +2,12 @@
 
 Every objective has one fixed layout per `LayoutConfig`, so each objective compiles once. The template
 is `[o; x^V; x^T; x^A; x^V_{t+1}; x^V_g; x^S; x^M]` with typed delimiters, except that the Stage-2
-metadata text sits right after the instruction (paper §4.3.1: "before the target action span"):
+metadata text sits right after the instruction (paper §4.3.1: "before the target action span") and the
+sensor windows follow it, also before the action span: the PO goal image stays the last span, so hiding
+it (goal dropout) leaves exactly the goal-free layout and one checkpoint serves both compositions:
 
     PO  <|po|> <|soi|> V_t <|eoi|> | BOS instr EOS pad.. | [<|meta|> metadata EOS pad..]
-        | <|soact|> A* <|eoact|> | [<|soi|> V_goal <|eoi|>] | [<|sosen|> S_m <|eosen|>  per sensor type m]
+        | [<|sosen|> S_m <|eosen|>  per sensor type m] | <|soact|> A* <|eoact|> | [<|soi|> V_goal <|eoi|>]
     WM  <|wm|> <|soi|> V_t <|eoi|> | BOS instr EOS pad.. | <|soact|> A <|eoact|> | <|soi|> V_{t+1}* <|eoi|>
     GP  <|gp|> <|soi|> V_0 <|eoi|> | BOS instr EOS pad.. | <|soi|> V_goal* <|eoi|>
     TU  <|tu|> (<|soi|> frame_f <|eoi|>) x tu_frames | BOS (instr EOS pad..)*
@@ -238,13 +240,13 @@ def make_layout(objective: "Objective | str", cfg: LayoutConfig) -> LayoutSpec:
         if cfg.metadata_len:
             b.fixed("metadata_meta", "meta")
             b.add("metadata", Modality.TEXT, cfg.metadata_len - 1, "context")
-        b.action(cfg.action_len, "target")
-        if cfg.po_goal:
-            b.image("goal_image", cfg.image_tokens, "context")
         for m, n in enumerate(cfg.sensor_lens):
             b.fixed(f"sensor{m}_sosen", "sosen")
             b.add(f"sensor{m}", Modality.SENSOR + m, n, "context")
             b.fixed(f"sensor{m}_eosen", "eosen")
+        b.action(cfg.action_len, "target")
+        if cfg.po_goal:
+            b.image("goal_image", cfg.image_tokens, "context")
     elif objective is Objective.WM:
         b.action(cfg.action_len, "context")
         b.image("next_image", cfg.image_tokens, "target")

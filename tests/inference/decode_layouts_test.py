@@ -59,7 +59,8 @@ def test_joint_layout(goal):
                                                               j.span("next_image").start:j.span("next_image").stop])
     act, ctx = j.active_positions(2), j.context_positions(2)
     assert np.union1d(act, ctx).size == j.length and np.intersect1d(act, ctx).size == 0
-    assert j.span("action").start - 2 in act and j.span("next_image").stop + 1 in act
+    # the window reaches two positions past the next-state span, clipped where it ends the sequence (no goal)
+    assert j.span("action").start - 2 in act and min(j.span("next_image").stop + 1, j.length - 1) in act
 
 
 def test_query_errors():

@@ -53,8 +53,8 @@ def test_po_span_order_with_all_options():
     lay = make_layout("po", CONFIGS[1])
     assert lay.names == (
         "objective", "image_soi", "image", "image_eoi", "instruction", "metadata_meta", "metadata",
-        "action_soact", "action", "action_eoact", "goal_image_soi", "goal_image", "goal_image_eoi",
-        "sensor0_sosen", "sensor0", "sensor0_eosen", "sensor1_sosen", "sensor1", "sensor1_eosen")
+        "sensor0_sosen", "sensor0", "sensor0_eosen", "sensor1_sosen", "sensor1", "sensor1_eosen",
+        "action_soact", "action", "action_eoact", "goal_image_soi", "goal_image", "goal_image_eoi")
     assert lay.span("metadata").length == 8  # metadata_len counts <|meta|>
     assert lay.span("sensor1").modality == Modality.SENSOR + 1
     assert lay.span("sensor0").role == "context" and lay.span("goal_image").role == "context"

@@ -40,9 +40,12 @@ def test_dropout_masks_the_goal_suffix_of_a_fraction_of_po_rows():
     assert feed.batch("wm", 0, 1)["attn_mask"].all() and feed.action_stats == {"x": 1}
     with pytest.raises(ValueError, match="po_goal"):
         GoalDropoutFeed(_Feed(layouts), make_layouts(dataclasses.replace(cfg, po_goal=False))[Objective.PO], 0.2, 0)
-    with pytest.raises(ValueError, match="goal span last"):
-        GoalDropoutFeed(_Feed(layouts), make_layouts(dataclasses.replace(cfg, sensor_lens=(3,)))[Objective.PO],
-                        0.2, 0)
+    # sensor windows come before the action span: the goal is still the suffix, and only it is hidden
+    with_sensor = make_layouts(dataclasses.replace(cfg, sensor_lens=(3,)))
+    po_s = with_sensor[Objective.PO]
+    assert po_s.names[-3:] == ("goal_image_soi", "goal_image", "goal_image_eoi")
+    m = GoalDropoutFeed(_Feed(with_sensor), po_s, 0.9, 0).batch("po", 0, 0)["attn_mask"]
+    assert m[:, po_s.span("sensor0").slice].all() and not m[:, po_s.span("goal_image").slice].all()
 
 
 def test_masked_goal_equals_the_goal_free_layout():
