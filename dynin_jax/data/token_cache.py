@@ -23,6 +23,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from dynin_jax.data import images as codec
+from dynin_jax.data.mcap_shards import ShardReader
+
 
 def frame_key(image: np.ndarray) -> int:
     img = np.ascontiguousarray(image, dtype=np.uint8)
@@ -37,16 +40,10 @@ def image_keys(images: np.ndarray) -> np.ndarray:
 
 
 def _episode_frames(path: str, episode: int, role: str, size: int) -> np.ndarray:
-    from dynin_jax.data import images as codec
-    from dynin_jax.data.mcap_shards import ShardReader
     with ShardReader(path) as sh:
-        e = sh.episodes[episode]
-        out = []
-        for data, _ in sh.frames(episode, role, range(e.num_steps)):
-            img = codec.decode_image(data, min_size=(size, size))
-            if sh.channel_order == "bgr":
-                img = img[..., ::-1]
-            out.append(codec.resize(np.ascontiguousarray(img), (size, size)))
+        steps = range(sh.episodes[episode].num_steps)
+        out = [codec.resize(np.ascontiguousarray(img), (size, size))
+               for img in sh.images(episode, role, steps, min_size=(size, size))]
     return np.stack(out)
 
 
@@ -54,7 +51,6 @@ def build_token_cache(shard_paths: Sequence[str], encode: Callable[[np.ndarray],
                       out_path: str, role: str = "primary", batch: int = 256, threads: int = 8,
                       meta: dict | None = None) -> dict:
     """Encode every `role` frame of the shards (deduplicated) and write `out_path` atomically."""
-    from dynin_jax.data.mcap_shards import ShardReader
     jobs = []
     for p in shard_paths:
         with ShardReader(p) as sh:
