@@ -27,6 +27,7 @@ import collections
 import dataclasses
 import json
 import os
+import threading
 import zlib
 from typing import Any, Callable, Mapping, Sequence
 
@@ -34,7 +35,8 @@ import numpy as np
 
 from dynin_jax.data import images as image_codec
 from dynin_jax.data.mcap_shards import ShardReader, list_shards
-from dynin_jax.data.rotation import KIND_OF_OBJECTIVE, RankStream, RotationPlan, SampleRef, SourceIndex
+from dynin_jax.data.rotation import (KIND_OF_OBJECTIVE, RankStream, RotationPlan, SampleRef, SourceIndex,
+                                     read_mixture)
 from dynin_jax.data.stats import load_stats
 from dynin_jax.tokenizers.action import ActionStats, normalize_with_stats, tokenize_with_stats
 from dynin_jax.tokens import TokenSpace
@@ -52,9 +54,7 @@ def load_mixture(mixture: "str | Mapping[str, float]", shard_root: str | None = 
     """{source: weight} from a mixture file ({'sources': [{'name', 'weight'}]}) or a mapping. With
     `shard_root`, sources that have no converted shards there are dropped (and must not all be)."""
     if isinstance(mixture, str):
-        with open(mixture) as f:
-            doc = json.load(f)
-        weights = {m["name"]: float(m["weight"]) for m in doc["sources"]}
+        weights = read_mixture(mixture)
     else:
         weights = {k: float(v) for k, v in mixture.items()}
     if shard_root is not None:
@@ -102,20 +102,24 @@ def load_source_stats(shard_root: str, names: Sequence[str]) -> dict[str, Action
 
 # ---- samples ---------------------------------------------------------------------------------------
 class _ReaderCache:
-    """Open shard readers of this process (LRU); dropped when pickled into a worker."""
+    """Open shard readers of this process (LRU), shared by all reader threads; dropped when pickled
+    into a worker. An evicted reader is not closed here: a thread may still be reading it (readers
+    are thread-safe and close their file when the last reference goes)."""
 
     def __init__(self, size: int = 64):
         self.size, self._r = size, collections.OrderedDict()
+        self._lock = threading.Lock()
 
     def get(self, path: str) -> ShardReader:
-        r = self._r.get(path)
-        if r is None:
-            r = self._r[path] = ShardReader(path)
-            if len(self._r) > self.size:
-                self._r.popitem(last=False)[1].close()
-        else:
-            self._r.move_to_end(path)
-        return r
+        with self._lock:
+            r = self._r.get(path)
+            if r is None:
+                r = self._r[path] = ShardReader(path)
+                if len(self._r) > self.size:
+                    self._r.popitem(last=False)
+            else:
+                self._r.move_to_end(path)
+            return r
 
     def __getstate__(self):
         return {"size": self.size}
@@ -174,10 +178,7 @@ class SampleBuilder:
         per_cam = []
         for role in self.cameras:
             imgs = []
-            for data, _ in sh.frames(ep, role, steps):
-                img = image_codec.decode_image(data, min_size=(S, S) if crop is None else None)
-                if sh.channel_order == "bgr":
-                    img = img[..., ::-1]
+            for img in sh.images(ep, role, steps, min_size=(S, S) if crop is None else None):
                 if crop is not None:
                     scale, fy, fx = crop
                     h, w = img.shape[:2]
@@ -273,16 +274,18 @@ class ShardPipeline:
 
     def __post_init__(self):
         self._streams: dict[tuple[str, int], RankStream] = {}
+        self._streams_lock = threading.Lock()
         self._it = None
         self._it_pos = -1
 
     def stream(self, objective: str, rank: int) -> RankStream:
         key = (objective, rank)
-        if key not in self._streams:
-            plan = self.plans[KIND_OF_OBJECTIVE[objective]]
-            self._streams[key] = RankStream(plan, rank, self.num_ranks, stream=f"{self.seed}:{objective}",
-                                            block=self.block, window=self.window)
-        return self._streams[key]
+        with self._streams_lock:  # Grain reader threads ask concurrently
+            if key not in self._streams:
+                plan = self.plans[KIND_OF_OBJECTIVE[objective]]
+                self._streams[key] = RankStream(plan, rank, self.num_ranks, stream=f"{self.seed}:{objective}",
+                                                block=self.block, window=self.window)
+            return self._streams[key]
 
     def refs(self, objective: str, index: int) -> list[tuple[int, int, SampleRef]]:
         """[(rank, position, SampleRef)] of batch `index` of `objective` for this process."""
@@ -348,7 +351,12 @@ class ShardPipeline:
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_it"], d["_it_pos"] = None, -1
+        del d["_streams_lock"]
         return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._streams_lock = threading.Lock()
 
 
 def _parse_absl_flags() -> None:

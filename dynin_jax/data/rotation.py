@@ -29,17 +29,41 @@ from __future__ import annotations
 import argparse
 import bisect
 import dataclasses
+import difflib
 import json
 import os
 import sys
+import threading
 import zlib
 from typing import Iterable, Sequence
 
 import numpy as np
 
+from dynin_jax.data.cli import fail
+from dynin_jax.data.shard_format import ShardError
+from dynin_jax.data.transforms import REGISTRY_PATH, TransformError, load_registry
+
 KINDS = ("transitions", "trajectories")
 KIND_OF_OBJECTIVE = {"po": "transitions", "wm": "transitions", "tu": "trajectories", "gp": "trajectories"}
 PAPER_STEPS_PER_TRAJECTORY = 65_217_081 / 1_332_985  # paper §4.1 totals (registry planning mode)
+
+
+class RotationError(ValueError):
+    """A mixture or plan that cannot be made from the given sources."""
+
+
+def read_mixture(path: str) -> dict[str, float]:
+    """{source: weight} of a mixture file ({'sources': [{'name', 'weight'}]})."""
+    with open(path) as f:
+        try:
+            doc = json.load(f)
+        except json.JSONDecodeError as e:
+            raise RotationError(f"mixture {path}: invalid JSON ({e})") from e
+    try:
+        return {str(m["name"]): float(m["weight"]) for m in doc["sources"]}
+    except (KeyError, TypeError, ValueError) as e:
+        raise RotationError(f"mixture {path}: expected {{'sources': [{{'name': ..., 'weight': ...}}]}} "
+                            f"({type(e).__name__}: {e})") from e
 
 
 def _rng(*key) -> np.random.Generator:
@@ -64,7 +88,7 @@ class SourceIndex:
 
     def __post_init__(self):
         if self.weight < 0:
-            raise ValueError(f"source {self.name!r}: weight {self.weight} must be >= 0")
+            raise RotationError(f"source {self.name!r}: weight {self.weight} must be >= 0")
         if not (len(self.steps) == len(self.shard) == len(self.local)):
             raise ValueError(f"source {self.name!r}: steps/shard/local lengths differ")
 
@@ -214,7 +238,7 @@ class RotationPlan:
         mu = np.array([float(p.sum()) for p in per_ep])
         total = float(mu.sum())
         if total <= 0:
-            raise ValueError(f"no {kind} with mass > 0 in {len(sources)} sources (weights x counts all 0)")
+            raise RotationError(f"no {kind} with mass > 0 in {len(sources)} sources (weights x counts all 0)")
         usable_eps = [int((s.usable(kind, horizon) > 0).sum()) for s in sources]
 
         def count(cap):
@@ -330,11 +354,12 @@ class RankEpoch:
         return int(self.cum[-1])
 
     def _window(self, b: int):
-        if self._win is None or self._win[0] != b:
+        win = self._win  # one read: another thread may swap the cached window meanwhile
+        if win is None or win[0] != b:
             size = min(self.window, len(self) - b * self.window)
             rng = _rng(*self.key, b)
-            self._win = (b, rng.permutation(size), rng.random(size))
-        return self._win
+            win = self._win = (b, rng.permutation(size), rng.random(size))
+        return win
 
     def __getitem__(self, p: int) -> SampleRef:
         if not 0 <= p < len(self):
@@ -361,16 +386,32 @@ class RankStream:
         self.stream, self.block, self.window, self.cache = stream, block, window, cache
         self._starts = [0]  # start position of epoch e = _starts[e]
         self._epochs: dict[int, RankEpoch] = {}
+        self._lock = threading.RLock()  # Grain reader threads share one stream
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        del d["_lock"]
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._lock = threading.RLock()
 
     def epoch(self, e: int) -> RankEpoch:
-        if e not in self._epochs:
-            if len(self._epochs) >= self.cache:
-                self._epochs.pop(min(self._epochs))
-            self._epochs[e] = self.plan.rank_epoch(e, self.rank, self.num_ranks, stream=self.stream,
-                                                   block=self.block, window=self.window)
-        return self._epochs[e]
+        with self._lock:
+            ep = self._epochs.get(e)
+            if ep is None:
+                if len(self._epochs) >= self.cache:
+                    self._epochs.pop(min(self._epochs))
+                ep = self._epochs[e] = self.plan.rank_epoch(e, self.rank, self.num_ranks, stream=self.stream,
+                                                            block=self.block, window=self.window)
+            return ep
 
     def _extend_to(self, position: int) -> None:
+        with self._lock:
+            self._extend_locked(position)
+
+    def _extend_locked(self, position: int) -> None:
         empty = 0
         while self._starts[-1] <= position:
             n = len(self.epoch(len(self._starts) - 1))
@@ -421,21 +462,23 @@ def report(plan: RotationPlan, num_ranks: int) -> str:
 
 def registry_sources(mixture_path: str, registry_path: str, kind: str) -> list[SourceIndex]:
     """Planning mode: sources at registry sizes, episodes of the paper's mean length (an estimate)."""
-    from dynin_jax.data.transforms import load_registry
     reg = load_registry(registry_path)
-    with open(mixture_path) as f:
-        mix = json.load(f)["sources"]
     out = []
     steps = int(round(PAPER_STEPS_PER_TRAJECTORY)) + 1
-    for m in mix:
-        n = int(reg[m["name"]].train_episodes or 0)
-        out.append(SourceIndex(m["name"], float(m["weight"]), np.full(n, steps, np.int64),
-                               np.zeros(n, np.int32), np.arange(n, dtype=np.int32)))
+    for name, weight in read_mixture(mixture_path).items():
+        if name not in reg:
+            close = difflib.get_close_matches(name, list(reg), n=1)
+            raise RotationError(f"mixture {mixture_path}: source {name!r} is not in the registry {registry_path}"
+                                + (f"; did you mean {close[0]!r}?" if close else ""))
+        n = int(reg[name].train_episodes or 0)
+        out.append(SourceIndex(name, weight, np.full(n, steps, np.int64), np.zeros(n, np.int32),
+                               np.arange(n, dtype=np.int32)))
     return out
 
 
 def main(argv: Iterable[str] | None = None) -> int:
-    from dynin_jax.data.transforms import REGISTRY_PATH
+    """Prints the plan; bad arguments or data end with one line `prog: error: ...` and rc 2."""
+    from dynin_jax.data.pipeline import index_sources, load_mixture  # pipeline imports this module
     default_mix = os.path.join(os.path.dirname(REGISTRY_PATH), "stage1_mixture.json")
     p = argparse.ArgumentParser(prog="python -m dynin_jax.data.rotation")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -453,17 +496,29 @@ def main(argv: Iterable[str] | None = None) -> int:
     r.add_argument("--horizon", type=int, default=5)
     r.add_argument("--seed", type=int, default=0)
     a = p.parse_args(list(argv) if argv is not None else None)
+    for flag, value, low in (("--ranks", a.ranks, 1), ("--groups", a.groups, 1), ("--records", a.records, 0),
+                             ("--horizon", a.horizon, 1)):
+        if value < low:
+            fail(p, f"{flag} must be >= {low}, got {value}")
+    for flag, path in (("--mixture", a.mixture), ("--registry", a.registry)):
+        if not os.path.isfile(path):
+            fail(p, f"{flag} {path} does not exist")
+    if a.shards is not None and not os.path.isdir(a.shards):
+        fail(p, f"--shards {a.shards} is not a directory")
     kind = KIND_OF_OBJECTIVE[a.objective]
-    if a.registry_counts:
-        sources = registry_sources(a.mixture, a.registry, kind)
-    else:
-        from dynin_jax.data.pipeline import index_sources, load_mixture
-        sources = index_sources(a.shards, load_mixture(a.mixture, a.shards))
-    plan = RotationPlan.build(sources, kind, num_groups=a.groups, num_records=a.records or None,
-                              horizon=a.horizon if kind == "transitions" else 1, seed=a.seed)
+    try:
+        if a.registry_counts:
+            sources = registry_sources(a.mixture, a.registry, kind)
+        else:
+            sources = index_sources(a.shards, load_mixture(a.mixture, a.shards))
+        plan = RotationPlan.build(sources, kind, num_groups=a.groups, num_records=a.records or None,
+                                  horizon=a.horizon if kind == "transitions" else 1, seed=a.seed)
+    except (FileNotFoundError, RotationError, ShardError, TransformError) as e:
+        fail(p, e)
     print(report(plan, a.ranks))
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # run the importable module's main: pipeline's errors are its classes, not __main__'s
+    from dynin_jax.data import rotation
+    sys.exit(rotation.main())

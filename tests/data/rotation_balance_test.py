@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from dynin_jax.data.rotation import RankStream, RotationPlan, SourceIndex, balance_groups, registry_sources
+from dynin_jax.data.rotation import main as rotation_main
 from dynin_jax.data.transforms import REGISTRY_PATH
 
 MIXTURE = os.path.join(os.path.dirname(REGISTRY_PATH), "stage1_mixture.json")
@@ -103,3 +104,24 @@ def test_resume_equals_uninterrupted():
         assert [fresh[p] for p in range(start, min(start + 200, 3000))] == seq[cut:cut + 200]
     other = RankStream(plan, 3, 8, stream="wm", window=64)
     assert [other[p] for p in range(50)] != seq[:50]  # objectives get their own permutations
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--shards", "{tmp}/none"], "--shards {tmp}/none is not a directory"),
+    (["--registry-counts", "--mixture", "{tmp}/none.json"], "--mixture {tmp}/none.json does not exist"),
+    (["--registry-counts", "--ranks", "0"], "--ranks must be >= 1, got 0"),
+    (["--registry-counts", "--groups", "0"], "--groups must be >= 1, got 0"),
+    (["--registry-counts", "--mixture", "{tmp}/layout.json"], "mixture {tmp}/layout.json: expected {'sources'"),
+    (["--registry-counts", "--mixture", "{tmp}/typo.json"], "'bridge_orgi' is not in the registry"),
+    (["--shards", "{tmp}", "--mixture", "{tmp}/typo.json"], "none of the 1 mixture sources has shards under"),
+])
+def test_report_cli_bad_input_is_one_line(tmp_path, capsys, args, says):
+    (tmp_path / "layout.json").write_text('{"mixture": {"kuka": 1.0}}')
+    (tmp_path / "typo.json").write_text('{"sources": [{"name": "bridge_orgi", "weight": 1}]}')
+    with pytest.raises(SystemExit) as e:
+        rotation_main(["report"] + [a.replace("{tmp}", str(tmp_path)) for a in args])
+    err = capsys.readouterr().err.splitlines()
+    assert e.value.code == 2 and len(err) == 1, err
+    assert err[0].startswith("python -m dynin_jax.data.rotation: error: ") and says.replace("{tmp}", str(tmp_path)) in err[0]
+    if "typo" in args[-1] and "--registry-counts" in args:
+        assert "did you mean 'bridge_orig'?" in err[0]

@@ -2,6 +2,7 @@
 
 import importlib.util
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -60,6 +61,23 @@ def test_batches_are_pure_and_the_iterator_matches(shards):
         ex = got[k]
         assert len(ex) == 4  # 2 local ranks x 2
         assert {"po": "actions", "wm": "next_image", "gp": "goal_image", "tu": "frames"}[OBJS[k % 4]] in ex[0]
+
+
+def test_eight_reader_threads_give_the_serial_batches(shards):
+    """Grain threads share one builder: one reader per shard (cache of 1: evicted while in use) and one
+    rotation stream per (objective, rank); their batches must be the serial ones."""
+    threaded = _pipe(shards, threads=8, prefetch=8)
+    threaded.builder._readers.size = 1
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        it = threaded.iterator(0)
+        got = [next(it) for _ in range(16)]
+    finally:
+        sys.setswitchinterval(old)
+    serial = _pipe(shards)
+    for k in range(16):
+        _same(got[k], serial.batch(k))
 
 
 def test_state_restore_equals_uninterrupted(shards):
