@@ -14,7 +14,8 @@ Each source is one declarative entry of `data/oxe_registry.json` (reference oxe_
     gripper    {"key": K, "index": i, "ops": [...]} with ops applied left to right from
                GRIPPER_OPS (r2a, bin, inv, clip, float), or {"const": 0 | 1} (ZERO / ONE)
     relabel    null | "state_delta" (bridge: motion = state[t+1, :6] - state[t, :6], last step dropped)
-    filters    e.g. "drop_first_if_zero", "zero_action_after_norm" (droid; applied by the pipeline)
+    filters    from FILTERS: "drop_first" (bridge: the first step goes, whatever its action, as openvla's
+               bridge_oxe/bridge_orig_dataset_transform), "zero_action_after_norm" (droid; the pipeline)
 
 `standardize(raw, spec)` turns a `rlds.RawEpisode` into a `StandardEpisode`; the primitive functions
 (`rel2abs_gripper`, `binarize_gripper`, rotation conversions) are pure numpy/scipy and tested alone.
@@ -23,6 +24,7 @@ Each source is one declarative entry of `data/oxe_registry.json` (reference oxe_
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import os
 from typing import Any, Callable, Mapping
@@ -36,6 +38,7 @@ from dynin_jax.data.rlds import RawEpisode, decode_codepoints, sniff_image_forma
 REGISTRY_PATH = os.path.join(os.path.dirname(__file__), "..", "..", "data", "oxe_registry.json")
 CAMERA_ROLES = ("primary", "secondary", "wrist")
 ACTION_SPACES = ("eef", "joint_pos", "base_2d")
+FILTERS = ("drop_first", "zero_action_after_norm")
 
 
 class TransformError(ValueError):
@@ -152,6 +155,11 @@ class SourceSpec:
             raise TransformError(f"{where}: language.encoding must be 'text' or 'codepoints'")
         if self.relabel not in (None, "state_delta"):
             raise TransformError(f"{where}: relabel={self.relabel!r}; expected null or 'state_delta'")
+        for f in self.filters:
+            if f not in FILTERS:
+                close = difflib.get_close_matches(f, FILTERS, n=1)
+                raise TransformError(f"{where}: unknown filter {f!r}; expected one of {FILTERS}"
+                                     + (f" (did you mean {close[0]!r}?)" if close else ""))
         if self.action_space == "eef":
             width = 0
             for part in self.action:
@@ -326,8 +334,9 @@ def standardize(raw: RawEpisode, spec: SourceSpec) -> StandardEpisode:
         raise TransformError(f"{where}: camera keys {missing} not in episode")
     proprio = _leaf(raw, spec.proprio, where).astype(np.float32) if spec.proprio else None
     keep = np.arange(T)
-    if "drop_first_if_zero" in spec.filters and T and not np.any(actions[0, :6]):
-        keep = keep[1:]  # bridge_orig: the all-zero first step goes before relabelling (openvla)
+    if "drop_first" in spec.filters and T:
+        # openvla drops Bridge's first step unconditionally: its "zero" action is ~1e-7, not exactly 0
+        keep = keep[1:]
     if spec.relabel == "state_delta":
         state = _leaf(raw, spec.proprio or "observation/state", where)[keep]
         actions = actions[keep]

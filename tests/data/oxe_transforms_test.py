@@ -110,6 +110,47 @@ def test_bridge_relabel_and_first_zero_step():
     np.testing.assert_array_equal(ep.actions[:, 6], 1.0)  # BIN(1.0) = open
 
 
+def _openvla_bridge(state, gripper):
+    """numpy re-implementation of openvla's bridge_*_dataset_transform + relabel_bridge_actions:
+    drop step 0 (unconditionally), motion = state[t+1, :6] - state[t, :6], drop the last step."""
+    state, gripper = state[1:], gripper[1:]
+    return np.concatenate([state[1:, :6] - state[:-1, :6], gripper[:-1, None]], axis=1)
+
+
+@pytest.mark.parametrize("source", ["bridge_orig", "bridge_oxe"])
+def test_bridge_first_step_with_tiny_nonzero_motion_is_dropped(source):
+    """Real Bridge shards: the 'zero' first-step motion is 2.1e-7..7.6e-7, never exactly 0; openvla
+    drops step 0 anyway, so 10 RLDS steps give 8 training steps (the old exact-zero test kept 9)."""
+    reg = load_registry()
+    T = 10
+    rng = np.random.default_rng(0)
+    state = np.cumsum(rng.normal(0, 0.01, (T, 7)), axis=0).astype(np.float32)
+    motion = rng.normal(0, 0.01, (T, 6)).astype(np.float32)
+    motion[0] = np.linspace(2.1e-7, 7.6e-7, 6)
+    grip = np.ones(T, np.float32)
+    frames = [bytes([0xFF, 0xD8, 0xFF, t]) for t in range(T)]
+    if source == "bridge_orig":
+        steps = {"action": np.c_[motion, grip], "language_instruction": ["put the cup away"] * T,
+                 "observation/image_0": frames, "observation/image_1": frames}
+    else:
+        steps = {"action/world_vector": motion[:, :3], "action/rotation_delta": motion[:, 3:],
+                 "action/open_gripper": grip, "observation/natural_language_instruction": ["put the cup away"] * T,
+                 "observation/image": frames, "observation/image_1": frames}
+    ep = standardize(RawEpisode({**steps, "observation/state": state}, {}, T), reg[source])
+    assert ep.num_steps == T - 2 == 8
+    np.testing.assert_allclose(ep.actions, _openvla_bridge(state.astype(np.float64), grip), atol=1e-7)
+    assert ep.frames["primary"] == frames[1:-1]  # observation t stays paired with action t
+
+
+def test_unknown_filter_is_named():
+    entry = {"cameras": {"primary": "observation/image"}, "language": {"key": "l"},
+             "action": [{"key": "action", "slice": [0, 6]}], "gripper": {"const": 1},
+             "filters": ["drop_frist"]}
+    with pytest.raises(TransformError, match="registry source 'x': unknown filter 'drop_frist'.*did you mean "
+                                             "'drop_first'"):
+        SourceSpec.from_dict("x", entry)
+
+
 def test_registry_covers_the_reference_table():
     reg = load_registry()
     assert len(reg) >= 55
