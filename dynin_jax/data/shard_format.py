@@ -192,10 +192,3 @@ def iter_messages(records: bytes, path: str) -> Iterator[tuple[int, int, bytes]]
             channel, _, log_time, _ = struct.unpack_from("<HIQQ", records, pos + 9)
             yield channel, log_time, records[pos + 9 + MESSAGE_HEADER:end]
         pos = end
-
-
-def parse_message(body: bytes) -> tuple[int, int, bytes]:
-    """Message record body (after opcode and length) -> (channel id, log time, payload)."""
-    channel, _, log_time, _ = struct.unpack_from("<HIQQ", body, 0)
-    return channel, log_time, body[MESSAGE_HEADER:]
-

@@ -10,6 +10,7 @@ reader), which costs one chunk read per chunk; re-converting such shards makes s
 
 from __future__ import annotations
 
+import bisect
 import io
 import json
 import os
@@ -77,8 +78,8 @@ class ShardReader:
         self._attachments = {a.name: a for a in summary.attachment_indexes}
         chunks = sorted(summary.chunk_indexes, key=lambda c: c.message_start_time)
         self._chunks = chunks
-        self._chunk_start = np.array([c.message_start_time for c in chunks], np.int64)
-        self._chunk_end = np.array([c.message_end_time for c in chunks], np.int64)
+        self._chunk_start = [c.message_start_time for c in chunks]
+        self._chunk_end = [c.message_end_time for c in chunks]
         self._channel = {ch.topic: cid for cid, ch in summary.channels.items()}
         missing = [t for t in [f"/obs/{r}" for r in self.roles] + ["/step"] if t not in self._channel]
         if missing and self.episodes:
@@ -186,11 +187,11 @@ class ShardReader:
                 self._msg_index[key] = got
         return got
 
-    def _chunk_data(self, c: int, where: str) -> bytes:
+    def _chunk_data(self, c: int, where) -> bytes:
         """Uncompressed records of chunk c after its CRC check."""
         data, ok = read_chunk(self._f.fileno(), self._chunks[c], self.path)
         if ok is False:
-            raise ShardError(f"{self.path}: {where}: chunk {c} (offset {self._chunks[c].chunk_start_offset}) "
+            raise ShardError(f"{self.path}: {_say(where)}: chunk {c} (offset {self._chunks[c].chunk_start_offset}) "
                              "fails its CRC (damaged bytes); re-convert the shard")
         if ok is None and FRAME_CRC not in self.lowdim():
             raise ShardError(f"{self.path}: no checksums at all (neither per-frame nor chunk CRCs): cannot tell "
@@ -199,30 +200,31 @@ class ShardReader:
 
     def _find(self, channel: int, ts: int) -> tuple[int, int] | None:
         """(chunk, offset of the message record in its records) of `channel` at log time ts."""
-        c = int(np.searchsorted(self._chunk_start, ts, side="right")) - 1
+        c = bisect.bisect_right(self._chunk_start, ts) - 1
         while c >= 0 and self._chunk_start[c] <= ts:  # chunks of one episode are disjoint in time
             if ts <= self._chunk_end[c]:
                 times, offs = self._message_index(c, channel)
-                i = int(np.searchsorted(times, ts))
+                i = int(times.searchsorted(ts))
                 if i < len(times) and times[i] == ts:
                     return c, int(offs[i])
             c -= 1
         return None
 
-    def _payload(self, channel: int, ts: int, where: str) -> bytes:
+    def _payload(self, channel: int, ts: int, where, checksummed: bool) -> bytes:
+        """Payload of the `channel` message at log time ts; where: str or (episode, role, step)."""
         found = self._find(channel, ts)
         if found is None:
-            raise ShardError(f"{self.path}: {where}: no such message in the shard")
+            raise ShardError(f"{self.path}: {_say(where)}: no such message in the shard")
         c, off = found
         ci = self._chunks[c]
         if ci.compression:
             rec = self._chunk_data(c, where)[off:]
             if len(rec) < 9:
-                raise ShardError(f"{self.path}: {where}: message offset {off} outside chunk {c}")
+                raise ShardError(f"{self.path}: {_say(where)}: message offset {off} outside chunk {c}")
             op, length = struct.unpack_from("<BQ", rec, 0)
             body = rec[9:9 + length]
         else:
-            if FRAME_CRC not in self.lowdim() and c not in self._checked_chunks:
+            if not checksummed and c not in self._checked_chunks:
                 self._chunk_data(c, where)  # older shard: trust the frame once its chunk passed the CRC
                 with self._lock:
                     self._checked_chunks.add(c)
@@ -230,41 +232,43 @@ class ShardReader:
             op, length = struct.unpack("<BQ", pread_exact(self._f.fileno(), 9, pos, self.path))
             body = pread_exact(self._f.fileno(), length, pos + 9, self.path) if op == OP_MESSAGE else b""
         if op != OP_MESSAGE or len(body) < MESSAGE_HEADER or len(body) != length:
-            raise ShardError(f"{self.path}: {where}: message index points at opcode {op} (chunk {c})")
+            raise ShardError(f"{self.path}: {_say(where)}: message index points at opcode {op} (chunk {c})")
         got_channel, _, log_time, _ = struct.unpack_from("<HIQQ", body, 0)
-        if (got_channel, log_time) != (channel, ts):
-            raise ShardError(f"{self.path}: {where}: message index points at channel {got_channel} time "
+        if got_channel != channel or log_time != ts:
+            raise ShardError(f"{self.path}: {_say(where)}: message index points at channel {got_channel} time "
                              f"{log_time}, expected channel {channel} time {ts} (damaged index)")
         return body[MESSAGE_HEADER:]
 
-    def _check_frame(self, payload: bytes, episode: int, role: str, t: int, where: str) -> tuple[bytes, str]:
-        low = self.lowdim()
-        crcs = low.get(FRAME_CRC)
-        if crcs is not None:
-            want = int(crcs[int(low["episode_starts"][episode]) + t, self.roles.index(role)])
-            if frame_checksum(payload) != want:
-                raise ShardError(f"{self.path}: {where}: frame bytes fail their crc32c checksum (damaged); "
-                                 "re-convert the shard")
+    def _frame(self, payload: bytes, want: int | None, where) -> tuple[bytes, str]:
+        """(image bytes, format) of a frame payload whose crc32c must be `want` (None: no checksum)."""
+        if want is not None and frame_checksum(payload) != want:
+            raise ShardError(f"{self.path}: {_say(where)}: frame bytes fail their crc32c checksum (damaged); "
+                             "re-convert the shard")
         img = CompressedImage()
         try:
             img.ParseFromString(payload)
         except DecodeError as e:
-            raise ShardError(f"{self.path}: {where}: frame message does not parse ({e})") from e
+            raise ShardError(f"{self.path}: {_say(where)}: frame message does not parse ({e})") from e
         return img.data, img.format
+
+    def _crc_column(self, episode: int, role: str) -> tuple[np.ndarray | None, int, int]:
+        low = self.lowdim()
+        return low.get(FRAME_CRC), int(low["episode_starts"][episode]), self.roles.index(role)
 
     def frames(self, episode: int, role: str, steps: Sequence[int]) -> list[tuple[bytes, str]]:
         """[(encoded bytes, 'jpeg'|'png')] of `role` at the given steps of one episode (checked)."""
         e = self.episodes[episode]
         role = self.role_for(role)
         channel = self._channel[f"/obs/{role}"]
+        crcs, base, col = self._crc_column(episode, role)
         out = []
         for t in steps:
             t = int(t)
-            where = f"episode {episode} {role} frame at step {t}"
+            where = (episode, role, t)
             if not 0 <= t < e.num_steps:
-                raise ShardError(f"{self.path}: {where}: the episode has {e.num_steps} steps")
-            out.append(self._check_frame(self._payload(channel, e.time_of(t, self.step_ns), where),
-                                         episode, role, t, where))
+                raise ShardError(f"{self.path}: {_say(where)}: the episode has {e.num_steps} steps")
+            payload = self._payload(channel, e.time_of(t, self.step_ns), where, crcs is not None)
+            out.append(self._frame(payload, None if crcs is None else int(crcs[base + t, col]), where))
         return out
 
     def images(self, episode: int, role: str, steps: Sequence[int], *,
@@ -311,8 +315,9 @@ class ShardReader:
                     proprio[t] = np.asarray(s.proprio, np.float32) if s.proprio else None
                 elif channel in roles:
                     r = roles[channel]
-                    frames[r][t], formats[r] = self._check_frame(payload, episode, r, t,
-                                                                 f"episode {episode} {r} frame at step {t}")
+                    crcs, base, col = self._crc_column(episode, r)
+                    frames[r][t], formats[r] = self._frame(payload, None if crcs is None else int(crcs[base + t, col]),
+                                                           (episode, r, t))
         for r, v in frames.items():
             missing = [t for t, x in enumerate(v) if x is None]
             if missing:
@@ -323,3 +328,10 @@ class ShardReader:
                              f"{[t for t, h in enumerate(have) if not h]}")
         return StandardEpisode(e.source, e.source_episode, e.instruction, self.actions(episode).copy(), frames,
                                formats, np.stack(proprio) if all(have) and T else None, self.channel_order)
+
+
+def _say(where) -> str:
+    """A read's place: a string, or (episode, role, step) of a frame."""
+    if isinstance(where, tuple):
+        return f"episode {where[0]} {where[1]} frame at step {where[2]}"
+    return where

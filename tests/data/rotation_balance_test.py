@@ -122,6 +122,7 @@ def test_report_cli_bad_input_is_one_line(tmp_path, capsys, args, says):
         rotation_main(["report"] + [a.replace("{tmp}", str(tmp_path)) for a in args])
     err = capsys.readouterr().err.splitlines()
     assert e.value.code == 2 and len(err) == 1, err
-    assert err[0].startswith("python -m dynin_jax.data.rotation: error: ") and says.replace("{tmp}", str(tmp_path)) in err[0]
+    assert err[0].startswith("python -m dynin_jax.data.rotation: error: ")
+    assert says.replace("{tmp}", str(tmp_path)) in err[0]
     if "typo" in args[-1] and "--registry-counts" in args:
         assert "did you mean 'bridge_orig'?" in err[0]

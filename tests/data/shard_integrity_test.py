@@ -189,7 +189,8 @@ def test_corrupt_lowdim_attachment_is_named_and_verify_checks_the_rest(shard, tm
 def test_truncated_end_and_damaged_start_name_the_right_end(shard, tmp_path, capsys):
     cut = _copy(shard, tmp_path / "cut.mcap", lambda d: d.__delitem__(slice(len(d) - 100, None)))
     for fn in (ShardReader, verify_shard):
-        with pytest.raises(ShardError, match=r"cut\.mcap: (1 problem\(s\): )?missing MCAP magic at the end \(truncated"):
+        with pytest.raises(ShardError, match=r"cut\.mcap: (1 problem\(s\): )?missing MCAP magic at the end "
+                                             r"\(truncated"):
             fn(cut)
     head = _copy(shard, tmp_path / "head.mcap", lambda d: d.__setitem__(1, 0))
     with pytest.raises(ShardError, match="missing MCAP magic at the start"):
