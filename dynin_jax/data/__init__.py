@@ -3,6 +3,8 @@
     rlds.py, tfrecord.py, example_proto.py   RLDS / TFRecord / tf.train.Example without TensorFlow
     transforms.py (+ data/oxe_registry.json) per-source standardization to the 7-D EE interface
     mcap_shards.py, convert.py, stats.py     MCAP episode shards, the converter CLI, q01/q99 statistics
+    shard_format/_writer/_reader/_verify.py  the shard format's checksums, writer, thread-safe reader, verify
+    cli.py                                   one-line `prog: error: ...` exits of the data CLIs
     rotation.py                              balanced distributed rotation (SPEC §6)
     pipeline.py, images.py                   Grain pipeline: rotation streams -> decoded, tokenized samples
     episodes.py, synthetic.py, samples.py    in-memory episodes and the generated tiny data
