@@ -27,14 +27,9 @@ from dynin_jax.tokenizers.action import ActionStats
 
 def episode_frames(sh: ShardReader, episode: int, role: str, size: int) -> np.ndarray:
     """uint8[num_steps, size, size, 3]: every frame of one episode's `role` camera, RGB, resized."""
-    e = sh.episodes[episode]
-    out = []
-    for data, _ in sh.frames(episode, role, range(e.num_steps)):
-        img = image_codec.decode_image(data, min_size=(size, size))
-        if sh.channel_order == "bgr":
-            img = img[..., ::-1]
-        out.append(image_codec.resize(np.ascontiguousarray(img), (size, size)))
-    return np.stack(out)
+    steps = range(sh.episodes[episode].num_steps)
+    return np.stack([image_codec.resize(np.ascontiguousarray(img), (size, size))
+                     for img in sh.images(episode, role, steps, min_size=(size, size))])
 
 
 def _read_shard(path: str, size: int, cameras: Sequence[str]) -> list[dict]:
