@@ -15,12 +15,14 @@ class Episode:
     actions: float32[T, 7]       3 translation, 3 rotation, absolute gripper in [0, 1] (1 = open).
     instruction: str             the task's language instruction.
     source: str                  dataset / suite name (selects the action statistics).
+    proprio: float32[T+1, p]     robot state at each frame, or None.
     """
 
     images: np.ndarray
     actions: np.ndarray
     instruction: str
     source: str = "unknown"
+    proprio: np.ndarray | None = None
 
     def __post_init__(self):
         if self.images.dtype != np.uint8 or self.images.ndim != 4 or self.images.shape[-1] != 3:
@@ -34,6 +36,9 @@ class Episode:
         if not np.all(np.isfinite(self.actions)):
             bad = np.argwhere(~np.isfinite(self.actions))[0].tolist()
             raise ValueError(f"Episode.actions contain NaN/inf at [step, dim]={bad} (source {self.source})")
+        if self.proprio is not None and (self.proprio.ndim != 2 or self.proprio.shape[0] != self.images.shape[0]):
+            raise ValueError(f"Episode.proprio must be [T+1, p] = [{self.images.shape[0]}, p], got "
+                             f"{list(self.proprio.shape)} (source {self.source})")
         if not self.instruction.strip():
             raise ValueError(f"Episode.instruction is empty (source {self.source})")
 

@@ -21,9 +21,10 @@ from typing import Mapping
 
 import numpy as np
 
-from dynin_jax.data.samples import ExampleSampler, tu_frame_steps
+from dynin_jax.data.samples import PROPRIO_SPAN, ExampleSampler, tu_frame_steps
 from dynin_jax.objectives.layouts import LayoutSpec, Objective, fixed_token_id
 from dynin_jax.tokenizers.action import normalize_with_stats, tokenize_with_stats
+from dynin_jax.tokenizers.sensor import tokenize_sensor
 from dynin_jax.tokens import TokenSpace
 
 PER_START = ("po", "wm")  # objectives with one example per chunk start; the others have one per episode
@@ -123,11 +124,14 @@ def _build_rows(sampler: ExampleSampler, layout: LayoutSpec) -> tuple[np.ndarray
         elif span.name.startswith("frame"):
             f = int(span.name[len("frame"):])
             tokens[:, sl] = frames(lambda e, T, tt: tu_frame_steps(T, sampler.tu_frames)[f])
+        elif span.name == PROPRIO_SPAN and o == "po" and sampler.proprio is not None:
+            tokens[:, sl] = np.stack([tokenize_sensor(eps[e].proprio[tt][None], sampler.proprio, space)
+                                      for e, tt in zip(episode, t)])
         elif span.name == "action":
             tokens[:, sl] = chunk_tokens
             if o == "po":
                 action_norm[:] = chunk_norm
         else:
             raise ValueError(f"SampleBank: layout {o} has span {span.name!r}, which the in-memory sampler does "
-                             "not provide (metadata and sensor spans need the host feed)")
+                             "not provide (sensor0 is the proprio window: data.proprio_bins > 0)")
     return tokens, action_norm, starts

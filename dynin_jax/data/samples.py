@@ -14,6 +14,7 @@ import numpy as np
 
 from dynin_jax.data.episodes import Episode
 from dynin_jax.tokenizers.action import ActionStats, normalize_with_stats, tokenize_with_stats
+from dynin_jax.tokenizers.sensor import SensorSpec, tokenize_sensor
 from dynin_jax.tokens import TokenSpace
 
 OBJECTIVES = ("po", "wm", "gp", "tu")
@@ -21,12 +22,26 @@ OBJECTIVES = ("po", "wm", "gp", "tu")
 
 @dataclasses.dataclass(frozen=True)
 class TokenizedEpisode:
-    """image_tokens int32[T+1, n]; instruction int32[k] (no BOS/EOS); actions float32[T, d]."""
+    """image_tokens int32[T+1, n]; instruction int32[k] (no BOS/EOS); actions float32[T, d];
+    proprio float32[T+1, p] (robot state at each frame) or None."""
 
     image_tokens: np.ndarray
     instruction: np.ndarray
     actions: np.ndarray
     source: str
+    proprio: np.ndarray | None = None
+
+
+PROPRIO_SPAN = "sensor0"  # the PO sensor window that carries proprioception (sensor type 0)
+
+
+def proprio_spec(episodes: Sequence[TokenizedEpisode], num_bins: int) -> SensorSpec:
+    """q01 / q99 bounds of every frame's proprio over the episodes: the tokenizer of the PO proprio window."""
+    missing = [i for i, e in enumerate(episodes) if e.proprio is None]
+    if missing:
+        raise ValueError(f"data.proprio_bins > 0 but episodes {missing[:5]} carry no proprio (the shards store "
+                         "no robot state)")
+    return SensorSpec.from_data("proprio", 0, num_bins, np.concatenate([e.proprio for e in episodes]))
 
 
 def tokenize_episode(ep: Episode, encode_images: Callable[[np.ndarray], np.ndarray],
@@ -35,7 +50,8 @@ def tokenize_episode(ep: Episode, encode_images: Callable[[np.ndarray], np.ndarr
     if ids.size == 0:
         raise ValueError(f"instruction {ep.instruction!r} of source {ep.source} encodes to no tokens")
     return TokenizedEpisode(image_tokens=np.asarray(encode_images(ep.images), np.int32),
-                            instruction=ids, actions=ep.actions.astype(np.float32), source=ep.source)
+                            instruction=ids, actions=ep.actions.astype(np.float32), source=ep.source,
+                            proprio=None if ep.proprio is None else ep.proprio.astype(np.float32))
 
 
 @dataclasses.dataclass
@@ -44,6 +60,7 @@ class ExampleSampler:
 
     horizon: action chunk length H (chunk tokens = H * action_dim, time-major).
     stats: per-source action statistics (a single entry "*" applies to every source).
+    proprio: the tokenizer of the robot state at the chunk's first frame, shown to PO as `sensor0`; None = none.
     World Modeling targets the frame after the whole chunk has been executed (t + H): the chunk is
     the action that produces it.
     """
@@ -54,6 +71,7 @@ class ExampleSampler:
     num_bins: int
     horizon: int
     tu_frames: int
+    proprio: SensorSpec | None = None
 
     def __post_init__(self):
         if not self.episodes:
@@ -86,6 +104,11 @@ class ExampleSampler:
             return e, 0
         return e, int(rng.integers(self.num_starts(e)))
 
+    @property
+    def sensor_specs(self) -> dict[str, SensorSpec]:
+        """{PO sensor span: its tokenizer} (stored with a checkpoint for the policy)."""
+        return {PROPRIO_SPAN: self.proprio} if self.proprio is not None else {}
+
     def num_starts(self, episode: int) -> int:
         """Chunk starts t of PO/WM examples in an episode: 0 .. T - H."""
         return self.episodes[episode].actions.shape[0] - self.horizon + 1
@@ -98,6 +121,8 @@ class ExampleSampler:
         if objective in ("po", "wm"):
             out["image"] = ep.image_tokens[t]
             out["actions"], out["action_norm"] = self._chunk(ep, t)
+            if objective == "po" and self.proprio is not None:
+                out[PROPRIO_SPAN] = tokenize_sensor(ep.proprio[t][None], self.proprio, self.space)
             if objective == "wm":
                 out["next_image"] = ep.image_tokens[t + self.horizon]
             out["goal_image"] = ep.image_tokens[-1]

@@ -35,7 +35,8 @@ def episode_frames(sh: ShardReader, episode: int, role: str, size: int) -> np.nd
 def _read_shard(path: str, size: int, cameras: Sequence[str]) -> list[dict]:
     with ShardReader(path) as sh:
         return [{"frames": {r: episode_frames(sh, i, r, size) for r in cameras}, "actions": sh.actions(i),
-                 "instruction": sh.episodes[i].instruction, "steps": sh.episodes[i].num_steps}
+                 "proprio": sh.proprio(i), "instruction": sh.episodes[i].instruction,
+                 "steps": sh.episodes[i].num_steps}
                 for i in range(len(sh.episodes))]
 
 
@@ -46,7 +47,8 @@ def load_tokenized_episodes(shard_root: str, mixture: "str | Mapping[str, float]
                             threads: int = 8) -> tuple[list[TokenizedEpisode], dict[str, ActionStats]]:
     """Every episode of the mixture's sources under `shard_root`, tokenized; and the per-source statistics.
 
-    image_tokens int32[T+1, n_cameras * n] (views concatenated as in the pipeline), actions float32[T, d].
+    image_tokens int32[T+1, n_cameras * n] (views concatenated as in the pipeline), actions float32[T, d],
+    proprio float32[T+1, p] where the shards store it.
     """
     weights = load_mixture(mixture, shard_root)
     sources = index_sources(shard_root, weights)
@@ -82,8 +84,11 @@ def load_tokenized_episodes(shard_root: str, mixture: "str | Mapping[str, float]
                     text_cache[text] = ids[:max_instruction_tokens] if max_instruction_tokens is not None else ids
                 if text_cache[text].size == 0:
                     raise ValueError(f"{path}: instruction {text!r} encodes to no tokens")
+                proprio = e["proprio"]
+                if proprio is not None and proprio.shape[0] != n:
+                    raise ValueError(f"{path}: an episode has {n} frames but {proprio.shape[0]} proprio rows")
                 out.append(TokenizedEpisode(image_tokens=image_tokens, instruction=text_cache[text],
-                                            actions=actions, source=source))
+                                            actions=actions, source=source, proprio=proprio))
     if not out:
         raise FileNotFoundError(f"no episodes in the shards under {os.path.abspath(shard_root)}")
     return out, stats

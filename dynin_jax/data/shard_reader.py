@@ -158,6 +158,14 @@ class ShardReader:
         s = low["episode_starts"]
         return low["actions"][s[episode]:s[episode + 1]]
 
+    def proprio(self, episode: int) -> np.ndarray | None:
+        """float32[num_steps, p] proprioception of one episode, or None where the shard stores none."""
+        low = self.lowdim()
+        if "proprio" not in low:
+            return None
+        s = low["episode_starts"]
+        return low["proprio"][s[episode]:s[episode + 1]]
+
     # ---- frames ----------------------------------------------------------------------------------
     def role_for(self, role: str) -> str:
         """`role`, or the wrist view for sources that have no such camera (nyu_door, gnm)."""

@@ -35,7 +35,7 @@ def _render(size: int, targets: dict[str, np.ndarray], pos: np.ndarray, gripper:
 
 def generate_episode(rng: np.random.Generator, *, image_size: int = 32, num_steps: int = 16,
                      num_targets: int = 2, max_speed: float = 0.12, source: str = "synthetic_reach") -> Episode:
-    """One episode: `num_steps` actions, `num_steps + 1` images."""
+    """One episode: `num_steps` actions, `num_steps + 1` images and proprio rows (gripper x, y, open)."""
     names = list(rng.choice(list(COLORS), size=num_targets, replace=False))
     cells = rng.choice(16, size=num_targets, replace=False)  # targets on a 4x4 grid of cell centres
     targets = {n: np.array([(c % 4 + 0.5) / 4, (c // 4 + 0.5) / 4]) for n, c in zip(names, cells)}
@@ -44,6 +44,7 @@ def generate_episode(rng: np.random.Generator, *, image_size: int = 32, num_step
     pos = rng.uniform(0.05, 0.95, size=2)
     gripper = 1.0
     images, actions = [_render(image_size, targets, pos, gripper)], []
+    proprio = [[pos[0], pos[1], gripper]]
     for _ in range(num_steps):
         delta = goal - pos
         dist = np.linalg.norm(delta)
@@ -53,9 +54,10 @@ def generate_episode(rng: np.random.Generator, *, image_size: int = 32, num_step
         actions.append([step[0], step[1], 0.0, 0.0, 0.0, 0.0, gripper])
         pos = np.clip(pos + step, 0.0, 1.0)
         images.append(_render(image_size, targets, pos, gripper))
+        proprio.append([pos[0], pos[1], gripper])
     verb = VERBS[int(rng.integers(len(VERBS)))]
     return Episode(images=np.stack(images), actions=np.asarray(actions, np.float32),
-                   instruction=verb.format(goal_name), source=source)
+                   instruction=verb.format(goal_name), source=source, proprio=np.asarray(proprio, np.float32))
 
 
 def generate_dataset(seed: int, num_episodes: int, **kw) -> list[Episode]:

@@ -46,6 +46,7 @@ class RunSpec:
     renderer: str = "auto"
     image_size: int = 128
     needs_images: bool = False       # remote policies see agentview images
+    needs_proprio: bool = False      # ... and the robot state (obs['state'], 8-D) where they were trained with it
     local_agent: str | None = None   # 'expert' | 'random' (closed loop) or None (remote policy)
     execute_steps: int = 1
     seed: int = 0
@@ -238,8 +239,11 @@ class Lane:
         images = None
         if result is None and self.spec.needs_images:
             images = self._images()
+        proprio = None
+        if result is None and self.spec.needs_proprio:
+            proprio = np.asarray(self.env.observe(self.state, render_images=False)["state"], np.float32)
         resets, self.reset_pending = self.reset_pending, []
-        return {"images": images, "instructions": self.instructions, "reset_slots": resets,
+        return {"images": images, "proprio": proprio, "instructions": self.instructions, "reset_slots": resets,
                 "episodes_finished": finished, "unit_result": result}
 
     def start_unit(self, unit) -> dict:

@@ -144,11 +144,13 @@ class PolicyDriver:
         if hasattr(p, "reset"):
             p.reset(np.asarray(rows))
 
-    def act(self, group: int, images: np.ndarray, instructions: list[str]):
-        """images uint8[B, H, W, 3] -> (float32[B, k, 7] actions to execute, metrics dict)."""
+    def act(self, group: int, images: np.ndarray, instructions: list[str], proprio: np.ndarray | None = None):
+        """images uint8[B, H, W, 3] (+ proprio float32[B, p] for policies that take it) -> (float32[B, k, 7]
+        actions to execute, metrics dict)."""
         p = self.policies[group]
         t0 = time.perf_counter()
-        chunk = np.asarray(p.act(images, instructions), np.float32)
+        kw = {} if proprio is None else {"proprio": proprio}
+        chunk = np.asarray(p.act(images, instructions, **kw), np.float32)
         self.seconds += time.perf_counter() - t0
         self.calls += 1
         if chunk.ndim != 3 or chunk.shape[0] != images.shape[0] or chunk.shape[2] != 7:

@@ -128,7 +128,7 @@ class _LaneView:
     def __init__(self, lid, group, worker, row, size):
         self.id, self.group, self.worker, self.row, self.size = lid, group, worker, row, size
         self.unit: Unit | None = None
-        self.images = None
+        self.images = self.proprio = None
         self.instructions = [""] * size
         self.queries: dict[str, list] = collections.defaultdict(list)
 
@@ -199,7 +199,9 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
     lsize = config_lib.lane_size(cfg)
     num_lanes = max(1, min(cfg.num_envs // lsize, len(pending) or 1))
     spec = RunSpec(env_factory=env_factory, lane_size=lsize, episodes=cfg.episodes, backend=cfg.backend,
-                   impl=cfg.impl, renderer=cfg.renderer, image_size=int(image_size), needs_images=remote, local_agent=None if remote else cfg.policy,
+                   impl=cfg.impl, renderer=cfg.renderer, image_size=int(image_size), needs_images=remote,
+                   needs_proprio=remote and bool(getattr(policy, "needs_proprio", False)),
+                   local_agent=None if remote else cfg.policy,
                    execute_steps=execute_steps, seed=cfg.seed, videos=cfg.videos,
                    video_dir=os.path.join(cfg.out, "videos"), video_fps=cfg.video_fps)
     fp = cfg.fingerprint()
@@ -295,7 +297,7 @@ def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progr
     size = spec.image_size
 
     def assign(lane: _LaneView):
-        lane.unit, lane.images = None, None
+        lane.unit, lane.images, lane.proprio = None, None, None
         lane.queries = collections.defaultdict(list)
         if queue and not _past(deadline_unix):
             lane.unit = queue.popleft()
@@ -308,7 +310,7 @@ def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progr
             finish(lane.unit, msg["unit_result"], lane.queries)
             assign(lane)
             return
-        lane.images, lane.instructions = msg["images"], list(msg["instructions"])
+        lane.images, lane.proprio, lane.instructions = msg["images"], msg.get("proprio"), list(msg["instructions"])
         if len(msg["reset_slots"]):        # episodes that started in these slots: forget their per-env state
             driver.reset(lane.group, lane.row + np.asarray(msg["reset_slots"], np.int64))
 
@@ -335,7 +337,12 @@ def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progr
             # reject empty text (the batch keeps its compiled shape)
             pad = active[0].instructions[0]
             instr = [x for lane in glanes for x in (lane.instructions if lane.unit is not None else [pad] * lane.size)]
-            chunk, metrics = driver.act(g, images, instr)
+            proprio = None
+            if spec.needs_proprio:
+                width = next(lane.proprio.shape[1] for lane in active)
+                proprio = np.concatenate([lane.proprio if lane.unit is not None else
+                                          np.zeros((lane.size, width), np.float32) for lane in glanes])
+            chunk, metrics = driver.act(g, images, instr, proprio)
             timing["policy_queries"], timing["policy_s"] = driver.calls, driver.seconds
             for lane in active:
                 for k, v in metrics.items():

@@ -38,6 +38,7 @@ from dynin_jax.inference.metrics import chunk_metrics
 from dynin_jax.inference.rerank import RerankSettings
 from dynin_jax.objectives import rollout_metadata_text
 from dynin_jax.tokenizers.action import ActionStats, detokenize_with_stats
+from dynin_jax.tokenizers.sensor import SensorSpec, tokenize_sensor
 from dynin_jax.tokenizers.text import load_text_tokenizer
 from dynin_jax.tokens import TokenSpace
 
@@ -102,7 +103,7 @@ class Policy:
                  rerank: RerankSettings | None = None, execution: ExecutionSettings | None = None,
                  seed: int = 0, backbone: Backbone | None = None,
                  vision_tokenizer: VisionTokenizer | None = None, text_tokenizer=None, controller=None,
-                 fused_projections: bool = True):
+                 fused_projections: bool = True, sensor_specs: Mapping[str, SensorSpec] | None = None):
         if backbone is None:
             # decode with q/k/v and gate/up as one GEMM each: at a few rows per step fewer, wider GEMMs
             # read the weights faster (8b step 9.4 -> 7.6 ms on an H100, benchmarks/RESULTS.md); one copy
@@ -119,6 +120,11 @@ class Policy:
         self.horizon = int(train_cfg.data.action_horizon)
         self.action_dim = int(train_cfg.data.action_dim)
         self.stats = action_stats
+        self.sensor_specs = dict(sensor_specs or {})
+        wanted = [f"sensor{m}" for m in range(len(self.layout_cfg.sensor_lens))]
+        if sorted(self.sensor_specs) != wanted:
+            raise ValueError(f"the layout has sensor windows {wanted} (layout.sensor_lens="
+                             f"{list(self.layout_cfg.sensor_lens)}) but sensor tokenizers for {sorted(self.sensor_specs)}")
         if action_stats.dim != self.action_dim:
             raise ValueError(f"action statistics have {action_stats.dim} channels, config data.action_dim="
                              f"{self.action_dim}")
@@ -176,7 +182,8 @@ class Policy:
             params, _, _ = ckpt.restore(step, abstract)
         finally:
             ckpt.close()
-        return cls(params, graphdef, space, train_cfg, stats, **kw)
+        sensors = {k: SensorSpec.from_dict(v) for k, v in meta.get("sensor_specs", {}).items()}
+        return cls(params, graphdef, space, train_cfg, stats, sensor_specs=sensors, **kw)
 
     def set_controller_params(self, params) -> None:
         """New controller parameters (e.g. after a PPO update); the compiled decoders are reused."""
@@ -226,6 +233,24 @@ class Policy:
             raise ValueError(f"got {len(texts)} metadata strings for {n} images")
         return metadata_span([self.text.encode(t) for t in texts], self.layout_cfg.metadata_len - 1, self.space)
 
+    @property
+    def needs_proprio(self) -> bool:
+        """Whether `act` takes the robot state (`proprio`): the checkpoint was trained with a proprio window."""
+        return bool(self.sensor_specs)
+
+    def encode_proprio(self, proprio, n: int) -> dict[str, np.ndarray] | None:
+        """float[N, p] robot state -> {"sensor0": int32[N, p]} sensor ids (None when the layout has no window)."""
+        if not self.sensor_specs:
+            return None
+        if proprio is None:
+            raise ValueError(f"this policy was trained with a proprio window ({self.sensor_specs['sensor0'].dim} "
+                             "channels): pass act(..., proprio=float[N, p])")
+        proprio = np.asarray(proprio, np.float64)
+        spec = self.sensor_specs["sensor0"]
+        if proprio.shape != (n, spec.dim):
+            raise ValueError(f"proprio has shape {proprio.shape}, expected ({n}, {spec.dim})")
+        return {"sensor0": np.asarray(tokenize_sensor(proprio[:, None, :], spec, self.space), np.int32)}
+
     # ---- acting --------------------------------------------------------------------------------
     def reset(self, envs: Sequence[int] | np.ndarray | None = None) -> None:
         """Forget the predicted goals of `envs` (all when None): their next query predicts a new one."""
@@ -242,12 +267,13 @@ class Policy:
         self._calls += 1
         return jax.random.fold_in(self._key, self._calls)
 
-    def act(self, images, instructions: str | Sequence[str], metadata=None, *, key=None) -> np.ndarray:
-        """images uint8[N, H, W, 3], one instruction per env (or one for all) -> float32[N, H, d_a]."""
+    def act(self, images, instructions: str | Sequence[str], metadata=None, *, proprio=None, key=None) -> np.ndarray:
+        """images uint8[N, H, W, 3], one instruction per env (or one for all), proprio float[N, p] (robot
+        state; policies with `needs_proprio`) -> float32[N, H, d_a]."""
         image_ids = self.encode_images(images)
         n = image_ids.shape[0]
         inputs = QueryInputs(image=image_ids, instruction=self.encode_instructions(instructions, n),
-                             metadata=self.encode_metadata(metadata, n))
+                             metadata=self.encode_metadata(metadata, n), sensors=self.encode_proprio(proprio, n))
         key = self._next_key(key)
         evals: dict = {}
         ms: dict = {}
@@ -270,9 +296,13 @@ class Policy:
         """Compile every program of the composition for `num_envs` environments (the first `act`
         otherwise pays for compilation in its metrics); goals predicted here are forgotten."""
         s = int(self.cfg.data.image_size)
-        self.act(np.zeros((num_envs, s, s, 3), np.uint8), instruction)
+        proprio = None
+        if self.sensor_specs:
+            spec = self.sensor_specs["sensor0"]
+            proprio = np.tile((np.asarray(spec.low) + np.asarray(spec.high)) / 2, (num_envs, 1))
+        self.act(np.zeros((num_envs, s, s, 3), np.uint8), instruction, proprio=proprio)
         if self.composer.spec.goal and self.execution.goal_refresh == "episode":
-            self.act(np.zeros((num_envs, s, s, 3), np.uint8), instruction)  # the goal-given path
+            self.act(np.zeros((num_envs, s, s, 3), np.uint8), instruction, proprio=proprio)  # the goal-given path
         self.reset()
 
     def _episode_goals(self, inputs: QueryInputs, key, evals, ms) -> np.ndarray:
@@ -306,9 +336,9 @@ class RecedingHorizon:
         self.policy.reset(envs)
         self._chunk = None
 
-    def __call__(self, images, instructions, metadata=None) -> np.ndarray:
+    def __call__(self, images, instructions, metadata=None, proprio=None) -> np.ndarray:
         if self._chunk is None or self._i >= self.execute_steps or self._chunk.shape[0] != len(images):
-            self._chunk = self.policy.act(images, instructions, metadata)
+            self._chunk = self.policy.act(images, instructions, metadata, proprio=proprio)
             self._i = 0
         a = self._chunk[:, self._i]
         self._i += 1

@@ -522,7 +522,7 @@ class Recipe:
             decode = decode.replace(action=dataclasses.replace(decode.action, tau=float(tau)))
         return Policy(p.params, p.graphdef, p.space, p.cfg, p.stats, composition=s["composition"], decode=decode,
                       execution=ExecutionSettings(execute_steps=int(e["execute_steps"])), seed=0,
-                      vision_tokenizer=p.vision, text_tokenizer=p.text)
+                      vision_tokenizer=p.vision, text_tokenizer=p.text, sensor_specs=p.sensor_specs)
 
     # ---- report -----------------------------------------------------------------------------------
     def stage_report(self):

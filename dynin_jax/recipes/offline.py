@@ -29,6 +29,7 @@ class Sample:
     future: np.ndarray     # x^V_{t+H}
     actions: np.ndarray    # float32[H, 7] standardized demo actions a[t:t+H]
     instruction: str
+    proprio: np.ndarray | None = None   # float32[p] robot state at t (shards that store it)
 
 
 def heldout_samples(paths: list[str], *, per_episode: int, horizon: int, size: int) -> list[Sample]:
@@ -40,10 +41,11 @@ def heldout_samples(paths: list[str], *, per_episode: int, horizon: int, size: i
             continue
         ts = np.unique(np.linspace(0, T - horizon, per_episode).round().astype(int))
         with ShardReader(p) as sh:
-            acts = sh.actions(i)
+            acts, proprio = sh.actions(i), sh.proprio(i)
         for t in ts:
             f = read_frames(p, i, [int(t), int(t) + horizon, 0, T], size=size)
-            out.append(Sample(f[0], f[2], f[3], f[1], acts[t:t + horizon].astype(np.float32), e.instruction))
+            out.append(Sample(f[0], f[2], f[3], f[1], acts[t:t + horizon].astype(np.float32), e.instruction,
+                              None if proprio is None else proprio[t].astype(np.float32)))
     if not out:
         raise ValueError(f"no held-out samples with >= {horizon} transitions in {len(paths)} shards")
     return out
@@ -73,6 +75,8 @@ def action_metrics(policy, samples: list[Sample], *, compositions, decodes, no_c
     images = policy.encode_images(np.stack([s.image for s in samples]))
     firsts = policy.encode_images(np.stack([s.first for s in samples]))
     instr = policy.encode_instructions([s.instruction for s in samples], len(samples))
+    sensors = policy.encode_proprio(np.stack([s.proprio for s in samples]) if policy.needs_proprio else None,
+                                    len(samples))
     variants = [(c, d, "prefix") for c in compositions for d in decodes]
     if no_cache:
         variants += [(c, "bl7", "none") for c in compositions]
@@ -83,7 +87,8 @@ def action_metrics(policy, samples: list[Sample], *, compositions, decodes, no_c
         toks, evals, ms = [], [], []
         key = jax.random.key(seed)
         for bi, idx in enumerate(_batches(list(range(len(samples))), batch)):
-            inputs = QueryInputs(image=images[idx], instruction=instr[idx], initial_image=firsts[idx])
+            inputs = QueryInputs(image=images[idx], instruction=instr[idx], initial_image=firsts[idx],
+                                 sensors=None if sensors is None else {k: v[idx] for k, v in sensors.items()})
             if bi == 0:  # compile outside the timing
                 composer(policy.params, inputs, key)
             r = composer(policy.params, inputs, jax.random.fold_in(key, bi))
@@ -95,7 +100,9 @@ def action_metrics(policy, samples: list[Sample], *, compositions, decodes, no_c
         pred_norm = bins_to_normalized(toks - space.action_start, nb)
         err = np.abs(pred_norm - gt_norm)
         name = f"{comp}__{dec}" + ("__cachenone" if cache == "none" else "")
+        per_dim = err.reshape(len(samples), policy.horizon, -1).mean((0, 1))
         out[name] = {"acc_at_0.1": float(np.mean(err <= 0.1)), "mae": float(np.mean(err)),
+                     "mae_per_dim": [round(float(x), 4) for x in per_dim],
                      "token_acc": fid["token_acc"], "bin_mae": fid["action_mae"],
                      "evals_per_chunk": float(np.mean(np.concatenate(evals))), "query_ms": float(np.mean(ms)),
                      "samples": len(samples), "composition": comp, "decode": dec, "cache": cache}

@@ -117,12 +117,15 @@ def resolve_weights_path(path: str) -> tuple[str, int]:
     return path, steps[-1]
 
 
-def policy_meta(cfg, action_stats: dict, *, step: int, micro_step: int) -> dict[str, Any]:
+def policy_meta(cfg, action_stats: dict, *, step: int, micro_step: int,
+                sensor_specs: dict | None = None) -> dict[str, Any]:
     """The meta item of a model checkpoint (what `Policy.load` and resuming read): step, micro-step (the data
-    state), the TrainConfig, its token space and model config, per-source action statistics, versions."""
+    state), the TrainConfig, its token space and model config, per-source action statistics, the tokenizers of
+    the PO sensor windows ({span name: SensorSpec}), versions."""
     return {"step": int(step), "micro_step": int(micro_step), "config": cfg.to_dict(),
             "token_space": cfg.token_space().to_dict(), "model_config": dataclasses.asdict(cfg.model_config()),
             "action_stats": {k: v.to_dict() for k, v in action_stats.items()},
+            "sensor_specs": {k: v.to_dict() for k, v in (sensor_specs or {}).items()},
             "versions": {"jax": jax.__version__}}
 
 

@@ -107,6 +107,9 @@ class DataSection:
     # "host": batches serialized on the host per request; "device": every example serialized once and kept in
     # accelerator memory, batches gathered there (small datasets: train/device_feed.py)
     feed: str = "host"
+    # > 0: PO shows the robot state at the chunk's first frame as sensor window 0 (layout.sensor_lens = [p]),
+    # binned into this many bins with q01/q99 bounds of the training episodes (stored with the checkpoint)
+    proprio_bins: int = 0
 
     def __post_init__(self):
         if self.source not in ("synthetic", "mcap"):
@@ -162,6 +165,18 @@ class TrainConfig:
         if not 1 <= self.tokens.num_bins <= space.action_size:
             raise ValueError(f"tokens.num_bins={self.tokens.num_bins} must be in [1, "
                              f"action_size={space.action_size}] of token space {space.name!r}")
+        bins, sensors = self.data.proprio_bins, self.layout.sensor_lens
+        if bins < 0:
+            raise ValueError(f"data.proprio_bins={bins} must be >= 0 (0 = no proprio window)")
+        if bins and len(sensors) != 1:
+            raise ValueError(f"data.proprio_bins={bins} needs layout.sensor_lens=[p] (one window of the p proprio "
+                             f"channels), got {list(sensors)}")
+        if sensors and not bins:
+            raise ValueError(f"layout.sensor_lens={list(sensors)} but data.proprio_bins=0: the proprio window is "
+                             "the only sensor source; set data.proprio_bins (e.g. 256)")
+        if bins and (not space.num_sensor_types or bins > space.sensor_block_sizes[0]):
+            raise ValueError(f"data.proprio_bins={bins} must be in [1, {space.sensor_block_sizes[:1] or 0}] (sensor "
+                             f"block 0 of token space {space.name!r})")
 
     def token_space(self) -> TokenSpace:
         return TokenSpace.by_name(self.tokens.space)

@@ -25,11 +25,12 @@ import jax
 import numpy as np
 
 from dynin_jax.data.sample_bank import SampleBank
-from dynin_jax.data.samples import ExampleSampler, compute_action_stats, tokenize_episode
+from dynin_jax.data.samples import ExampleSampler, compute_action_stats, proprio_spec, tokenize_episode
 from dynin_jax.data.shard_episodes import load_tokenized_episodes
 from dynin_jax.data.synthetic import generate_dataset
 from dynin_jax.objectives import LayoutSpec, Objective, ObjectiveSchedule, collate, serialize
 from dynin_jax.tokenizers.action import ActionStats
+from dynin_jax.tokenizers.sensor import SensorSpec
 from dynin_jax.tokenizers.text import load_text_tokenizer
 from dynin_jax.tokenizers.vision import ColorGridTokenizer
 from dynin_jax.tokens import TokenSpace
@@ -65,6 +66,10 @@ class BatchFeed:
     @property
     def action_stats(self) -> dict[str, ActionStats]:
         return self.sampler.stats
+
+    @property
+    def sensor_specs(self) -> dict[str, SensorSpec]:
+        return self.sampler.sensor_specs
 
 
 def vision_encoder(cfg: TrainConfig, space: TokenSpace, cameras: int = 1):
@@ -162,11 +167,21 @@ def in_memory_sampler(cfg: TrainConfig) -> ExampleSampler:
         encode_images, _ = vision_encoder(cfg, space)
         tokenized = [tokenize_episode(ep, encode_images, text.encode) for ep in episodes]
         stats = compute_action_stats(episodes)
-    return ExampleSampler(tokenized, stats, space, cfg.tokens.num_bins, d.action_horizon, cfg.layout.tu_frames)
+    proprio = None
+    if d.proprio_bins:
+        proprio = proprio_spec(tokenized, d.proprio_bins)
+        if proprio.dim != cfg.layout.sensor_lens[0]:
+            raise ValueError(f"layout.sensor_lens={list(cfg.layout.sensor_lens)} but the episodes carry {proprio.dim} "
+                             f"proprio channels; set layout.sensor_lens=[{proprio.dim}]")
+    return ExampleSampler(tokenized, stats, space, cfg.tokens.num_bins, d.action_horizon, cfg.layout.tu_frames,
+                          proprio)
 
 
 def _build_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> BatchFeed:
     if cfg.data.source == "mcap":
+        if cfg.data.proprio_bins:
+            raise ValueError("data.proprio_bins > 0 with data.source='mcap' needs data.feed='device' (the Grain "
+                             "pipeline builds no proprio window)")
         return build_shard_feed(cfg, layouts)
     return BatchFeed(in_memory_sampler(cfg), layouts, cfg.token_space(), cfg.data.batch_size, cfg.data.seed)
 

@@ -66,6 +66,10 @@ class DeviceFeed:
     def action_stats(self):
         return self.bank.sampler.stats
 
+    @property
+    def sensor_specs(self) -> dict:
+        return self.bank.sampler.sensor_specs
+
     def refs(self, objective, micro_step: int, request: int) -> tuple[np.ndarray, np.ndarray]:
         """(rows int32[local_batch], drop bool[local_batch]) of one request, drawn on the host."""
         o = Objective.parse(objective).value

@@ -132,7 +132,8 @@ class Trainer:
                                   f"differs from this run's {self.cfg.to_dict()['model']}")
 
     def meta(self, state: TrainState) -> dict:
-        return policy_meta(self.cfg, self.feed.action_stats, step=state.step,
+        return policy_meta(self.cfg, self.feed.action_stats, sensor_specs=getattr(self.feed, "sensor_specs", {}),
+                           step=state.step,
                            micro_step=state.step * self.cfg.optim.accum_steps)
 
     def save(self, state: TrainState) -> None:

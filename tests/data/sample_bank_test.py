@@ -2,17 +2,20 @@
 `rows(rng)` names the examples `ExampleSampler.sample` draws with the same generator. Also the shard loader
 behind data.feed='device': its episodes give the Grain pipeline's samples."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from dynin_jax.data.pipeline import build_pipeline
 from dynin_jax.data.rotation import SampleRef
 from dynin_jax.data.sample_bank import SampleBank
-from dynin_jax.data.samples import ExampleSampler, compute_action_stats, tokenize_episode
+from dynin_jax.data.samples import ExampleSampler, compute_action_stats, proprio_spec, tokenize_episode
 from dynin_jax.data.shard_episodes import load_tokenized_episodes
 from dynin_jax.data.synthetic import generate_dataset
 from dynin_jax.data.synthetic_oxe import SYNTHETIC_SOURCES, ensure_synthetic_shards
 from dynin_jax.objectives import LayoutConfig, Objective, make_layouts, serialize
+from dynin_jax.tokenizers.sensor import tokenize_sensor
 from dynin_jax.tokenizers.text import ByteTokenizer
 from dynin_jax.tokenizers.vision import ColorGridTokenizer
 from dynin_jax.tokens import TokenSpace
@@ -21,18 +24,24 @@ SPACE = TokenSpace.tiny()
 H = 3
 
 
-def _sampler(num_episodes=5, steps=7):
+def _sampler(num_episodes=5, steps=7, proprio=False):
     eps = generate_dataset(4, num_episodes, image_size=16, num_steps=steps)
     grid, text = ColorGridTokenizer(SPACE, patch=8), ByteTokenizer(SPACE)
     tok = [tokenize_episode(e, grid.encode, text.encode) for e in eps]
-    return ExampleSampler(tok, compute_action_stats(eps), SPACE, 32, H, 3)
+    return ExampleSampler(tok, compute_action_stats(eps), SPACE, 32, H, 3,
+                          proprio_spec(tok, 16) if proprio else None)
 
 
-@pytest.mark.parametrize("po_goal", [False, True])
-def test_every_row_is_the_serialized_example(po_goal):
-    sampler = _sampler()
+@pytest.mark.parametrize("po_goal,proprio", [(False, False), (True, False), (True, True)])
+def test_every_row_is_the_serialized_example(po_goal, proprio):
+    sampler = _sampler(proprio=proprio)
     layouts = make_layouts(LayoutConfig(image_tokens=4, instruction_len=48, action_len=H * 7, tu_frames=3,
-                                        po_goal=po_goal))
+                                        po_goal=po_goal, sensor_lens=(3,) if proprio else ()))
+    if proprio:  # the window holds the robot state of the chunk's first frame, binned by the spec
+        ex = sampler.example("po", 2, 1)
+        np.testing.assert_array_equal(ex["sensor0"], tokenize_sensor(sampler.episodes[2].proprio[1][None],
+                                                                     sampler.proprio, SPACE))
+        assert (ex["sensor0"] >= SPACE.sensor_starts[0]).all() and (ex["sensor0"] < SPACE.sensor_starts[0] + 16).all()
     bank = SampleBank.build(sampler, layouts)
     for obj, layout in layouts.items():
         o = obj.value
@@ -65,10 +74,17 @@ def test_rows_follow_the_samplers_draws():
 
 
 def test_a_layout_span_the_sampler_lacks_is_named():
-    sampler = _sampler()
+    sampler = _sampler()  # no proprio spec: nothing fills the sensor window
     layouts = make_layouts(LayoutConfig(image_tokens=4, instruction_len=48, action_len=21, sensor_lens=(2,)))
-    with pytest.raises(ValueError, match="span 'sensor0'"):
+    with pytest.raises(ValueError, match="span 'sensor0'.*proprio_bins"):
         SampleBank.build(sampler, {Objective.PO: layouts[Objective.PO]})
+
+
+def test_proprio_needs_episodes_that_carry_it():
+    sampler = _sampler()
+    eps = [dataclasses.replace(e, proprio=None) if i == 3 else e for i, e in enumerate(sampler.episodes)]
+    with pytest.raises(ValueError, match=r"episodes \[3\] carry no proprio"):
+        proprio_spec(eps, 16)
 
 
 def test_shard_episodes_give_the_pipelines_samples(tmp_path):
