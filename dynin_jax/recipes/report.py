@@ -11,6 +11,7 @@ import json
 import os
 
 from dynin_jax.recipes.stages import read_json, write_json
+from dynin_jax.train.metrics import one_row_per_step
 
 OBJECTIVES = ("po", "wm", "gp", "tu")
 SECTIONS = ("## Commands and device time", "## Data", "## Vision tokenizer", "## Training",
@@ -19,6 +20,8 @@ SECTIONS = ("## Commands and device time", "## Data", "## Vision tokenizer", "##
 
 
 def read_metrics(path: str) -> list[dict]:
+    """Rows of a metrics.jsonl (none if it is absent), one per step: rows of steps a resume replayed are
+    superseded by the replay's (`train.metrics.one_row_per_step`)."""
     rows = []
     if os.path.exists(path):
         with open(path) as f:
@@ -29,7 +32,7 @@ def read_metrics(path: str) -> list[dict]:
                         rows.append(json.loads(line))
                     except ValueError:
                         pass  # a line cut by a kill
-    return rows
+    return one_row_per_step(rows)
 
 
 def plot_curves(rows: list[dict], path: str) -> str | None:

@@ -1,8 +1,13 @@
-"""Metrics sinks: JSON lines (always), TensorBoard (optional), console progress bar."""
+"""Metrics sinks: JSON lines (always), TensorBoard (optional), console progress bar.
+
+A resumed run replays the steps after its checkpoint and appends their rows again; `read_metrics`
+(what plots and reports read) keeps one row per step: the one of the run that went on.
+"""
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from typing import Any, Mapping
@@ -23,6 +28,11 @@ class MetricsWriter:
         os.makedirs(workdir, exist_ok=True)
         self.path = os.path.join(workdir, "metrics.jsonl")
         self._f = open(self.path, "a", buffering=1)
+        if self._f.tell() > 0:  # a kill may have cut the last row: start a new line, not glue onto it
+            with open(self.path, "rb") as f:
+                f.seek(-1, os.SEEK_END)
+                if f.read(1) != b"\n":
+                    self._f.write("\n")
         self._tb = None
         if tensorboard:
             try:
@@ -47,5 +57,29 @@ class MetricsWriter:
 
 
 def read_metrics(path: str) -> list[dict[str, Any]]:
+    """The rows of a metrics.jsonl, one per step (`one_row_per_step`). A line that is not JSON (a row
+    cut by a kill) is skipped with a warning naming the file and line."""
+    rows = []
     with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+        for n, line in enumerate(f, 1):
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except ValueError:
+                    logging.getLogger("dynin_jax.train").warning("%s:%d is not a JSON row (cut by a kill?); "
+                                                                 "skipped", path, n)
+    return one_row_per_step(rows)
+
+
+def one_row_per_step(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows in file order -> one row per step, steps increasing. A row for step s supersedes every
+    earlier row for a step >= s: those were logged after the checkpoint a resume restarted from, and
+    the resumed run replaced them. Rows without a step (MetricsWriter writes none) are dropped."""
+    kept: list[dict[str, Any]] = []
+    for row in rows:
+        if row.get("step") is None:
+            continue
+        while kept and kept[-1]["step"] >= row["step"]:
+            kept.pop()
+        kept.append(row)
+    return kept
