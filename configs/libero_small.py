@@ -94,7 +94,7 @@ def get_config(arg: str = ""):
                   batch_size=32, seed=0),
         mesh=dict(data=-1, fsdp=1, tensor=1),
         run=dict(max_steps=20000, log_every=50, save_every=1000, keep=2, seed=0, init_weights_from="",
-                 time_limit_s=0.0, tensorboard=False, progress=True))
+                 resume_from="latest", time_limit_s=0.0, tensorboard=False, progress=True))
     # data/pipeline.json options of the demo shard root (train/data_feed.py PIPELINE_DEFAULTS)
     c.pipeline = dict(cameras=["primary"], num_groups=8, threads=8, prefetch=4, augment=False, ranks_per_process=None)
 

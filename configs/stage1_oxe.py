@@ -47,7 +47,7 @@ def get_config(arg: str = ""):
                   batch_size=32, seed=0)
     c.mesh = dict(data=1, fsdp=-1, tensor=1)
     c.run = dict(max_steps=21800, log_every=10, save_every=500, keep=3, seed=0,
-                 init_weights_from="", tensorboard=True, progress=True)
+                 init_weights_from="", resume_from="latest", tensorboard=True, progress=True)
 
     if str(args.get("segment", "1")) == "2":
         c.objectives.lambdas = {"po": 1.0, "wm": 0.2, "tu": 0.05, "gp": 0.2}

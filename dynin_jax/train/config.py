@@ -127,6 +127,7 @@ class RunSection:
     keep: int = 3
     seed: int = 0
     init_weights_from: str = ""     # weights-only load (Stage-1 segment 2): fresh optimizer and schedule
+    resume_from: str = "latest"     # or "latest_valid": the newest complete, verified checkpoint step
     time_limit_s: float = 0.0       # stop (after a save) once this invocation ran this long; 0 = no limit
     deadline_unix: float = 0.0      # stop (after a save) at this wall-clock time (time.time()); 0 = none
     tensorboard: bool = True

@@ -100,10 +100,10 @@ class Trainer:
         return TrainState(params, opt_state, 0)
 
     def restore_or_init(self) -> TrainState:
-        latest = self.ckpt.latest_step()
-        if latest is not None:
-            params, opt_state, meta = self.ckpt.restore(latest, self.abstract_params_sharded,
-                                                        self.abstract_opt)
+        found = self.ckpt.restore_latest(self.abstract_params_sharded, self.abstract_opt,
+                                         mode=self.cfg.run.resume_from)
+        if found is not None:
+            latest, (params, opt_state, meta) = found
             self._check_compatible(meta, os.path.join(self.ckpt.directory, str(latest)))
             log.info("resumed from %s/%d", self.ckpt.directory, latest)
             return TrainState(params, opt_state, int(meta["step"]))

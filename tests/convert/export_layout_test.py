@@ -15,6 +15,7 @@ from dynin_jax.convert import to_torch, weights_io
 from dynin_jax.convert.errors import ConversionError
 from dynin_jax.model.layers import LAYER_PARAMS
 from dynin_jax.tokens import TokenSpace
+from dynin_jax.train import checksums
 
 SHARD = 300_000  # bytes; the largest tiny tensor (wte / head, 800 x 128 fp32) is 409600
 
@@ -155,6 +156,8 @@ def test_meta_config_shape_mismatch_lists_every_leaf_and_writes_nothing(tmp_path
     meta["model_config"]["n_layers"] = 4
     with open(meta_file, "w") as f:
         json.dump(meta, f)
+    step_dir = os.path.join(d, "3")  # as if saved so (the edit alone is refused as damage)
+    checksums.write(step_dir, 3, checksums.read(step_dir)["arrays"])
     out = str(tmp_path / "hf")
     with pytest.raises(ConversionError) as e:
         to_torch.export_checkpoint(d, out)
