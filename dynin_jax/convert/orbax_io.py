@@ -14,15 +14,18 @@ restored through Orbax's partial restore instead: same values, one leaf of memor
 
 `write_checkpoint` (the import) streams the other way: each leaf is built and written before the
 next one is built, so host memory holds one leaf, not the model.
+
+Integrity: `ParamReader` checks every file of `params` and `meta` against the step's
+`checksums.json` before reading (`dynin_jax.train.checkpoint.verify_step`), so a damaged step is
+refused with one error naming the step, the files and the arrays; `write_checkpoint` writes one.
 """
 
 from __future__ import annotations
 
+import asyncio
 import ctypes
 import dataclasses
 import glob
-import itertools
-import math
 import os
 import shutil
 from typing import Any, Callable, Iterator
@@ -36,7 +39,9 @@ from dynin_jax import model as model_lib
 from dynin_jax.convert.errors import ConversionError
 from dynin_jax.model.config import ModelConfig
 from dynin_jax.tokens import TokenSpace
-from dynin_jax.train.checkpoint import Checkpointer, check_step_complete, resolve_weights_path
+from dynin_jax.train import checksums
+from dynin_jax.train.checkpoint import Checkpointer, quiet_orbax, resolve_weights_path, verify_step
+from dynin_jax.train.checksums import chunk_regions
 
 _TMP_SUFFIX = ".orbax-checkpoint-tmp"  # Orbax's name for a step directory still being written
 # Storage chunk cap of imported leaves (Orbax's own is 2 GiB). The import writes one chunk at a time,
@@ -109,16 +114,6 @@ def expected_shapes(cfg: ModelConfig) -> dict[str, tuple[tuple[int, ...], np.dty
     return {param_path(_key_names(p)): (tuple(x.shape), np.dtype(x.dtype)) for p, x in flat}
 
 
-def chunk_regions(t) -> Iterator[tuple[slice, ...]]:
-    """Regions of the TensorStore `t`, one per storage chunk, covering it once in C order."""
-    shape = tuple(t.shape)
-    layout = t.chunk_layout
-    chunk = (layout.read_chunk.shape or layout.write_chunk.shape) if layout is not None else None
-    chunk = tuple(int(c) if c else n for c, n in zip(chunk, shape)) if chunk else shape
-    for cell in itertools.product(*[range(math.ceil(n / c)) for n, c in zip(shape, chunk)]):
-        yield tuple(slice(i * c, min((i + 1) * c, n)) for i, c, n in zip(cell, chunk, shape))
-
-
 class ParamReader:
     """Reads the params item of `<directory>/<step>` one leaf at a time (numpy arrays).
 
@@ -129,14 +124,15 @@ class ParamReader:
     def __init__(self, directory: str, step: int, cfg: ModelConfig, *, direct: bool = True):
         self.direct = direct  # False: always restore whole leaves through Orbax
         self.where = os.path.join(directory, str(step))
-        try:
-            check_step_complete(directory, step, ("params", "meta"))
+        try:  # every file of params and meta is checked against the step's checksums before it is read
+            verify_step(directory, step, ("params", "meta"))
         except Exception as e:
             raise ConversionError("cannot read checkpoint", str(e)) from e
         self.params_dir = os.path.join(self.where, "params")
         self._ckptr = ocp.PyTreeCheckpointer()
         try:
-            md = self._ckptr.metadata(self.params_dir)
+            with quiet_orbax():
+                md = self._ckptr.metadata(self.params_dir)
         except Exception as e:
             raise ConversionError(f"cannot read the params metadata of {self.where}",
                                   f"{type(e).__name__}: {e}") from e
@@ -157,19 +153,7 @@ class ParamReader:
     def _open_direct(self, path: str):
         """The leaf as a TensorStore, or None when Orbax's layout is not the one expected here."""
         keys, shape, dtype = self.stored[path]
-        name = ".".join(keys)
-        base = os.path.abspath(self.params_dir)
-        kvstores = ({"driver": "ocdbt", "base": f"file://{base}", "path": name},
-                    {"driver": "file", "path": os.path.join(base, name)})
-        for kv in kvstores:
-            for driver in ("zarr", "zarr3"):
-                try:
-                    t = ts.open({"driver": driver, "kvstore": kv}, open=True, read=True).result()
-                except Exception:  # not this layout; try the next
-                    continue
-                if tuple(t.shape) == shape and np.dtype(t.dtype.numpy_dtype) == dtype:
-                    return t
-        return None
+        return checksums.open_stored_array(self.params_dir, keys, shape, dtype)
 
     def chunks(self, path: str) -> Iterator[tuple[tuple[slice, ...], np.ndarray]]:
         """(region, values) pieces covering leaf `path` once, aligned to its storage chunks."""
@@ -225,6 +209,7 @@ class _OneLeafAtATime(ocp.type_handlers.NumpyHandler):
 
     def __init__(self):
         super().__init__(deepcopy_host_arrays=False)  # the built array is ours alone: no copy
+        self.hashes: dict[str, dict] = {}  # the checksums.json entry of each leaf written
 
     async def serialize(self, values, infos, args=None):
         args = args or [ocp.SaveArgs()] * len(values)
@@ -246,7 +231,9 @@ class _OneLeafAtATime(ocp.type_handlers.NumpyHandler):
             if tuple(array.shape) != leaf.shape or np.dtype(array.dtype) != leaf.dtype:
                 raise ValueError(f"write_checkpoint: {leaf.name} is {array.dtype}{tuple(array.shape)}, the model "
                                  f"expects {leaf.dtype}{leaf.shape}")
-            await self._background_serialize([array], [info], [arg])
+            digest, _ = await asyncio.gather(asyncio.to_thread(checksums.host_hash, array),  # while it is written
+                                             self._background_serialize([array], [info], [arg]))
+            self.hashes[f"params/{leaf.name}"] = {"shape": list(leaf.shape), "dtype": str(leaf.dtype), "hash": digest}
             del array  # before the next leaf is built
 
 
@@ -272,8 +259,9 @@ def write_checkpoint(out_dir: str, step: int, cfg: ModelConfig,
     holds the largest leaf, not the model. They are stored as numpy arrays (no `_sharding` entry),
     so a restore names its target shardings, as `Checkpointer.restore`'s callers do (without
     them Orbax returns numpy arrays). Orbax writes the step under a temporary name and renames
-    it when complete; on any error the temporary step (and `out_dir`, if this call made it) is
-    removed, so nothing is left that a restore would trust or a retry would trip over.
+    it when complete, then `checksums.json` is written (each leaf is hashed when built); on any
+    error the step (and `out_dir`, if this call made it) is removed, so nothing is left that a
+    restore would trust or a retry would trip over.
     """
     want = expected_shapes(cfg)
     if sorted(leaves) != sorted(want):
@@ -288,7 +276,8 @@ def write_checkpoint(out_dir: str, step: int, cfg: ModelConfig,
     if os.path.exists(os.path.join(out_dir, str(step))):
         raise ConversionError("cannot write checkpoint", f"{out_dir}/{step} already exists")
     made_dir = not os.path.exists(out_dir)
-    registry = ocp.type_handlers.create_type_handler_registry((_Deferred, _OneLeafAtATime()))
+    handler = _OneLeafAtATime()
+    registry = ocp.type_handlers.create_type_handler_registry((_Deferred, handler))
     mngr = ocp.CheckpointManager(
         out_dir, item_handlers={"params": ocp.PyTreeCheckpointHandler(type_handler_registry=registry),
                                 "meta": ocp.JsonCheckpointHandler()},
@@ -298,6 +287,7 @@ def write_checkpoint(out_dir: str, step: int, cfg: ModelConfig,
         mngr.save(step, args=ocp.args.Composite(params=ocp.args.PyTreeSave(state, save_args=save_args),
                                                 meta=ocp.args.JsonSave(meta)))
         mngr.wait_until_finished()
+        checksums.write(os.path.join(out_dir, str(step)), step, handler.hashes)
     except BaseException:
         mngr.close()
         if made_dir:
@@ -305,6 +295,7 @@ def write_checkpoint(out_dir: str, step: int, cfg: ModelConfig,
         else:
             for tmp in glob.glob(os.path.join(glob.escape(out_dir), f"{step}{_TMP_SUFFIX}*")):
                 shutil.rmtree(tmp, ignore_errors=True)
+            shutil.rmtree(os.path.join(out_dir, str(step)), ignore_errors=True)  # finalized, no checksums
         raise
     mngr.close()
     return os.path.join(out_dir, str(step))
