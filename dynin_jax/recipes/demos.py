@@ -2,8 +2,11 @@
 training source directory the shard pipeline reads, and frames for the tokenizer and offline metrics.
 
 Layout under the recipe workdir:
-    demos/<suite>/<task>.mcap        training demos (init states 0 .. E - h - 1, successful only)
-    heldout/<suite>/<task>.mcap      held-out demos (init states E - h .. E - 1)
+    demos/<suite>/<task>.mcap        training demos (demos 0 .. E - h - 1, successful only)
+    heldout/<suite>/<task>.mcap      held-out demos (demos E - h .. E - 1)
+Demos start from fresh layouts (collect.init='random': seeds `init_states.demo_seed`, recorded per demo in the
+shard metadata, disjoint from the 50 stored evaluation states' seeds), or from the stored states themselves
+(init='fixed', LIBERO's demo protocol: then evaluation starts from states the demos started from).
     shards/<source>/<suite>__<task>.mcap -> ../../demos/<suite>/<task>.mcap   (relative links)
     shards/<source>/stats.json, manifest.json;  shards/pipeline.json (loader options, one-source mixture)
 One source for all suites: the Stage-2 domain is LIBERO, and a checkpoint with one set of action
@@ -76,6 +79,7 @@ class TaskJob:
     only_success: bool
     impl: str = "jax"            # MJX implementation when backend == 'mjx'
     renderer: str = "auto"       # 'warp' with backend 'c': C physics, MJX-Warp frames (GPU without OpenGL)
+    init: str = "random"         # 'random': fresh layouts (demo_seed); 'fixed': stored states 0 .. E - 1
 
     @property
     def train_path(self) -> str:
@@ -87,7 +91,7 @@ class TaskJob:
 
 
 def collect_one(job: TaskJob) -> dict:
-    """Simulate one task's experts from init states 0..episodes-1; write its train / held-out shards."""
+    """Simulate one task's `episodes` expert demos; write its train / held-out (the last `heldout`) shards."""
     from dynin_jax.envs.mjx_libero.collect import collect_task
     from dynin_jax.envs.mjx_libero.demo_writer import DemoWriter
 
@@ -101,12 +105,12 @@ def collect_one(job: TaskJob) -> dict:
             DemoWriter(os.path.join(job.root, "heldout"), job.suite, format="mcap") as held_w:
         for demo in collect_task(f"{job.suite}/{job.name}", job.episodes, num_envs=job.num_envs,
                                  image_size=job.image_size, backend=job.backend, impl=job.impl,
-                                 renderer=job.renderer):
+                                 renderer=job.renderer, init=job.init):
             counts["attempted"] += 1
             counts["success"] += bool(demo.success)
             if job.only_success and not demo.success:
                 continue
-            if demo.init_id >= first_heldout:
+            if demo.index >= first_heldout:
                 held_w.add(demo)
                 counts["heldout"] += 1
             else:
@@ -114,7 +118,7 @@ def collect_one(job: TaskJob) -> dict:
                 counts["train"] += 1
                 counts["train_steps"].append(int(demo.actions.shape[0]))
     if counts["train"] == 0:
-        raise RuntimeError(f"{job.suite}/{job.name}: no successful expert demo among init states "
+        raise RuntimeError(f"{job.suite}/{job.name}: no successful expert demo among demos "
                            f"0..{first_heldout - 1}; nothing to train on")
     counts["wall_s"] = round(time.time() - t0, 2)
     counts["outputs"] = [p for p in (job.train_path, job.heldout_path) if os.path.exists(p)]

@@ -218,15 +218,17 @@ class Recipe:
         from dynin_jax.recipes.demos import TaskJob, build_source, collect_many, resolve_tasks
         c = self.cfg["collect"]
         episodes, heldout = int(c["episodes_per_task"]), int(c["heldout_per_task"])
-        if not 1 <= episodes <= 50 or not 0 <= heldout < episodes:
-            raise ValueError(f"collect.episodes_per_task={episodes} must be in 1..50 and heldout_per_task="
-                             f"{heldout} in [0, episodes)")
+        init = c.get("init", "random")
+        most = 50 if init == "fixed" else 1000  # stored states per task / init_states.MAX_DEMOS_PER_TASK
+        if not 1 <= episodes <= most or not 0 <= heldout < episodes:
+            raise ValueError(f"collect.episodes_per_task={episodes} must be in 1..{most} (collect.init={init!r}) and "
+                             f"heldout_per_task={heldout} in [0, episodes)")
         todo, done = [], {}
         for suite, index, name, _ in resolve_tasks(self.suites(), c["tasks"]):
             unit = st.Unit(self.root, f"collect/tasks/{suite}__{index}")
             job = TaskJob(suite, index, name, self.root, episodes, heldout, int(c["num_envs"]),
                           int(c["image_size"]), c["backend"], bool(c["only_success"]), c.get("impl", "jax"),
-                          c.get("renderer", "auto"))
+                          c.get("renderer", "auto"), init)
             inputs = {"job": {k: v for k, v in job.__dict__.items() if k != "root"}}
             if unit.status(inputs) == "done":
                 done[(suite, index)] = unit.marker()["summary"]

@@ -74,3 +74,46 @@ def test_collect_cli_writes_a_successful_demo(tmp_path, capsys):
     assert demo.success and demo.instruction == "pick up the black bowl from table center and place it on the plate"
     assert demo.agentview.shape[1:] == (32, 32, 3) and demo.agentview.shape[0] == demo.actions.shape[0] + 1
     assert demo.actions[-1, 6] == -1.0          # released: the gripper opens at the end
+
+
+def _object_xy(env, qpos):
+    """float[N, n_objects, 2]: the free objects' positions in a batch of qpos (what a layout places)."""
+    adr = np.asarray(env.index.object_qpos)          # start of each free joint: x, y, z, quaternion
+    return np.asarray(qpos)[:, adr[:, None] + np.arange(2)]
+
+
+def test_random_demo_layouts_are_none_of_the_evaluation_states():
+    """The protocol of the LIBERO recipe: demos from init='random' never start where an evaluation trial does."""
+    import jax
+
+    from dynin_jax.envs.mjx_libero import init_states, tasks
+    from dynin_jax.envs.mjx_libero.env import make
+    stored_seeds = {init_states.task_seed(t) for s in tasks.SUITES for t in tasks.suite_tasks(s)}
+    for suite in tasks.SUITES:
+        for task in tasks.suite_tasks(suite)[:3]:
+            seeds = [init_states.demo_seed(task, i) for i in range(6)]
+            assert not stored_seeds & set(seeds) and len(set(seeds)) == 6
+            env = make(task.full_name, num_envs=6, backend="c", init="random")
+            state = env.reset(jax.numpy.stack([jax.random.key(s) for s in seeds]))
+            demo_xy, eval_xy = _object_xy(env, state.ro.qpos), _object_xy(env, env.fixed_init_qpos)
+            # every demo layout is more than 1 mm (max over objects) from every one of the 50 stored states
+            gap = np.abs(demo_xy[:, None] - eval_xy[None]).max(axis=(2, 3))
+            assert gap.min() > 1e-3, (task.full_name, gap.min())
+
+
+@pytest.mark.skipif(not render.gl_available(), reason="no offscreen OpenGL")
+def test_collect_records_each_random_demos_seed(tmp_path, capsys):
+    import jax
+
+    from dynin_jax.envs.mjx_libero import init_states, tasks
+    from dynin_jax.envs.mjx_libero.env import make
+    rc = collect.main(["--suite", "libero_spatial", "--tasks", "2", "--episodes", "1", "--num-envs", "1",
+                       "--image-size", "32", "--init", "random", "--out", str(tmp_path)])
+    assert rc == 0
+    paths = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["paths"]
+    (demo,) = read_demos(paths[0])
+    task = tasks.suite_tasks("libero_spatial")[2]
+    assert (demo.init_id, demo.index, demo.seed) == (-1, 0, init_states.demo_seed(task, 0))
+    env = make(task.full_name, num_envs=1, backend="c", init="random")
+    first = env.observe(env.reset(jax.numpy.stack([jax.random.key(demo.seed)])), render_images=False)
+    np.testing.assert_allclose(demo.state[0], first["state"][0], atol=1e-5)  # the seed names the layout

@@ -2,7 +2,8 @@
 
     python -m dynin_jax.envs.mjx_libero.collect --suite libero_spatial --episodes 50 --out DIR
 
-Episode i of a task starts from the task's stored initial state i (LIBERO's protocol), ends at the first
+Episode i of a task starts from the task's stored initial state i (LIBERO's protocol; `--init random`: from a
+fresh layout whose seed no stored state used, `init_states.demo_seed`), ends at the first
 step whose goal holds (LIBERO's demos stop there) or at the suite's step limit. Writes one MCAP shard
 per task under DIR/<suite>/ (see demo_writer.py) and DIR/<suite>/summary.json (success per task).
 """
@@ -21,14 +22,20 @@ from .render import RENDERERS
 
 
 def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: int, backend: str = "c",
-                 impl: str = "jax", only_success: bool = False, progress=None, renderer: str = "auto"):
-    """Yields Demo records for init states 0..episodes-1 of one task. backend='mjx' with impl='warp', or
-    backend='c' with renderer='warp', render with the MJX-Warp batch renderer (GPU machines without OpenGL)."""
+                 impl: str = "jax", only_success: bool = False, progress=None, renderer: str = "auto",
+                 init: str = "fixed"):
+    """Yields Demo records of one task: init='fixed' starts demo i from stored state i (i < 50); init='random'
+    from a fresh layout of the same placement regions, sampled from `init_states.demo_seed(task, i)` (no stored
+    state's seed). backend='mjx' with impl='warp', or backend='c' with renderer='warp', render with the MJX-Warp
+    batch renderer (GPU machines without OpenGL)."""
     import jax
 
     from .demo_writer import Demo
     from .env import make
     from .experts import Expert
+    from .init_states import demo_seed
+    if init not in ("fixed", "random"):
+        raise ValueError(f"init={init!r}; expected 'fixed' (stored states) or 'random' (fresh layouts)")
     env = None
     for start in range(0, episodes, num_envs):
         ids = np.arange(start, min(start + num_envs, episodes))
@@ -36,10 +43,15 @@ def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: in
             kw = {"impl": impl} if backend == "mjx" else {}
             if renderer != "auto":
                 kw["renderer"] = renderer
-            env = make(task_name, num_envs=len(ids), backend=backend, init="fixed", **kw,
+            env = make(task_name, num_envs=len(ids), backend=backend, init=init, **kw,
                        cameras=("agentview", "robot0_eye_in_hand"), image_size=image_size)
             expert = Expert(env)
-        state = env.reset(jax.random.split(jax.random.key(0), len(ids)), init_ids=ids)
+        if init == "fixed":
+            seeds = np.full(len(ids), -1)
+            state = env.reset(jax.random.split(jax.random.key(0), len(ids)), init_ids=ids)
+        else:
+            seeds = np.asarray([demo_seed(env.task, int(i)) for i in ids])
+            state = env.reset(jax.vmap(jax.random.key)(jax.numpy.asarray(seeds, jax.numpy.uint32)))
         es = expert.reset(state)
         obs = env.observe(state)
         frames, acts = [], []
@@ -60,7 +72,8 @@ def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: in
             if only_success and not success[j]:
                 continue
             T = int(t_end[j])
-            yield Demo(suite=env.task.suite, task=env.task.name, instruction=env.instruction, init_id=int(init_id),
+            yield Demo(suite=env.task.suite, task=env.task.name, instruction=env.instruction,
+                       init_id=int(init_id) if init == "fixed" else -1, index=int(init_id), seed=int(seeds[j]),
                        success=bool(success[j]),
                        agentview=np.stack([f["agentview_image"][j] for f in frames[:T + 1]]),
                        wrist=np.stack([f["robot0_eye_in_hand_image"][j] for f in frames[:T + 1]]),
@@ -88,10 +101,13 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", default="auto", choices=RENDERERS,
                     help="warp with --backend c: C physics posed into the MJX-Warp renderer (GPU without OpenGL)")
     ap.add_argument("--only-success", action="store_true", help="drop failed episodes")
+    ap.add_argument("--init", default="fixed", choices=("fixed", "random"),
+                    help="fixed: demo i from stored state i (LIBERO); random: fresh layouts from seeds no stored "
+                         "state used (init_states.demo_seed), so evaluation on the stored states is on unseen ones")
     ap.add_argument("--format", default=None, choices=(None, "mcap", "npz"))
     args = ap.parse_args(argv)
-    if not 1 <= args.episodes <= 50:
-        ap.error("--episodes must be in 1..50 (50 stored initial states per task)")
+    if args.init == "fixed" and not 1 <= args.episodes <= 50:
+        ap.error("--episodes must be in 1..50 (50 stored initial states per task; --init random takes more)")
     try:
         args.suite = canonical_suite(args.suite)
     except ValueError as e:
@@ -107,7 +123,8 @@ def main(argv=None) -> int:
             ok = n = 0
             for demo in collect_task(task.full_name, args.episodes, num_envs=args.num_envs,
                                      image_size=args.image_size, backend=args.backend, impl=args.impl,
-                                     only_success=args.only_success, progress=bar, renderer=args.renderer):
+                                     only_success=args.only_success, progress=bar, renderer=args.renderer,
+                                     init=args.init):
                 writer.add(demo)
                 ok += demo.success
                 n += 1

@@ -27,7 +27,9 @@ CAMERA_OF_ROLE = {"primary": "agentview", "wrist": "robot0_eye_in_hand"}
 @dataclasses.dataclass
 class Demo:
     """agentview, wrist: uint8[T+1, H, W, 3]; actions: float32[T, 7] (LIBERO: gripper +1 closes);
-    state: float32[T+1, 8] (eef pos, eef axis-angle, 2 finger joints); joint_pos: float32[T+1, 7]."""
+    state: float32[T+1, 8] (eef pos, eef axis-angle, 2 finger joints); joint_pos: float32[T+1, 7].
+    init_id: the stored initial state it started from (-1: a fresh layout); index: the demo's number within
+    its task; seed: the layout's seed under init='random' (init_states.demo_seed; -1 for stored states)."""
     suite: str
     task: str
     instruction: str
@@ -38,6 +40,8 @@ class Demo:
     actions: np.ndarray
     state: np.ndarray
     joint_pos: np.ndarray
+    index: int = -1
+    seed: int = -1
 
     def __post_init__(self):
         t = self.actions.shape[0]
@@ -115,15 +119,17 @@ class DemoWriter:
             path = os.path.join(self.out_dir, self.suite, f"{demo.task}.mcap")
             w = mcap_shards.ShardWriter(path, source=demo.source, hz=self.hz, roles=ROLES)
             self._writers[demo.task] = w
-            self._meta[demo.task] = {"success": [], "init_id": []}
+            self._meta[demo.task] = {"success": [], "init_id": [], "index": [], "seed": []}
+        name = f"init{demo.init_id}" if demo.init_id >= 0 else f"demo{demo.index}"
         ep = StandardEpisode(
-            source=demo.source, episode_id=f"{demo.task}/init{demo.init_id}", instruction=demo.instruction,
+            source=demo.source, episode_id=f"{demo.task}/{name}", instruction=demo.instruction,
             actions=demo.standard_actions(),
             frames={"primary": [_png(f) for f in demo.agentview], "wrist": [_png(f) for f in demo.wrist]},
             formats={"primary": "png", "wrist": "png"}, proprio=demo.state.astype(np.float32))
         w.add(ep)
-        self._meta[demo.task]["success"].append(bool(demo.success))
-        self._meta[demo.task]["init_id"].append(int(demo.init_id))
+        for k, v in (("success", bool(demo.success)), ("init_id", int(demo.init_id)), ("index", int(demo.index)),
+                     ("seed", int(demo.seed))):
+            self._meta[demo.task][k].append(v)
         return w.path
 
     def _add_npz(self, demo: Demo) -> str:
@@ -132,15 +138,15 @@ class DemoWriter:
         np.savez_compressed(tmp, agentview=demo.agentview, wrist=demo.wrist, actions=demo.actions,
                             state=demo.state, joint_pos=demo.joint_pos,
                             meta=json.dumps({"suite": demo.suite, "task": demo.task, "instruction": demo.instruction,
-                                             "init_id": demo.init_id, "success": bool(demo.success)}))
+                                             "init_id": demo.init_id, "success": bool(demo.success),
+                                             "index": demo.index, "seed": demo.seed}))
         os.replace(tmp, path)
         self.paths.append(path)
         return path
 
     def close(self) -> list[str]:
         for task, w in self._writers.items():
-            w.extra.update({"suite": self.suite, "task": task, "env": "mjx_libero",
-                            "success": self._meta[task]["success"], "init_id": self._meta[task]["init_id"]})
+            w.extra.update({"suite": self.suite, "task": task, "env": "mjx_libero", **self._meta[task]})
             self.paths.append(w.close())
         self._writers = {}
         return sorted(set(self.paths))
@@ -166,12 +172,14 @@ def read_demos(path: str) -> list[Demo]:
         with np.load(path) as z:
             meta = json.loads(str(z["meta"]))
             return [Demo(meta["suite"], meta["task"], meta["instruction"], meta["init_id"], meta["success"],
-                         z["agentview"], z["wrist"], z["actions"], z["state"], z["joint_pos"])]
+                         z["agentview"], z["wrist"], z["actions"], z["state"], z["joint_pos"],
+                         meta.get("index", -1), meta.get("seed", -1))]
     from dynin_jax.data import mcap_shards
     out = []
     with mcap_shards.ShardReader(path) as r:
         success = json.loads(r.meta.get("success", "[]"))
         init_ids = json.loads(r.meta.get("init_id", "[]"))
+        index, seeds = json.loads(r.meta.get("index", "[]")), json.loads(r.meta.get("seed", "[]"))
         suite, task = r.meta.get("suite", ""), r.meta.get("task", "")
         for e in range(len(r.episodes)):
             ep = r.read_episode(e)
@@ -180,5 +188,6 @@ def read_demos(path: str) -> list[Demo]:
             wrist = np.stack([_decode(b) for b in ep.frames["wrist"]])
             out.append(Demo(suite, task, ep.instruction, int(init_ids[e]) if e < len(init_ids) else -1,
                             bool(success[e]) if e < len(success) else False, prim, wrist, a,
-                            ep.proprio, np.zeros((len(prim), 7), np.float32)))
+                            ep.proprio, np.zeros((len(prim), 7), np.float32),
+                            int(index[e]) if e < len(index) else -1, int(seeds[e]) if e < len(seeds) else -1))
     return out

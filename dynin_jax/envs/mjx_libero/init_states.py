@@ -21,8 +21,21 @@ def path(suite: str) -> str:
     return os.path.join(_DIR, f"{suite}.npz")
 
 
+DEMO_BASE_SEED = 1_000_000_000   # demo layouts: seeds in [1e9, 1.1e9), disjoint from every task_seed below
+MAX_DEMOS_PER_TASK = 1000
+
+
 def task_seed(task) -> int:
+    """The seed of a task's 50 stored states (keys: split(key(task_seed), 50)); in [20240617, 20340617)."""
     return BASE_SEED + zlib.crc32(task.full_name.encode()) % 100_000
+
+
+def demo_seed(task, index: int) -> int:
+    """The seed of demo `index` of a task under init='random': jax.random.key(demo_seed) samples its layout from
+    the same placement regions as the stored states, from a seed no stored state used."""
+    if not 0 <= int(index) < MAX_DEMOS_PER_TASK:
+        raise ValueError(f"demo index {index} must be in [0, {MAX_DEMOS_PER_TASK})")
+    return DEMO_BASE_SEED + (zlib.crc32(task.full_name.encode()) % 100_000) * MAX_DEMOS_PER_TASK + int(index)
 
 
 def generate(task, num: int = NUM_STATES, settle_steps: int = 10) -> np.ndarray:
