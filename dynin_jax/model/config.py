@@ -20,11 +20,15 @@ ATTENTION_IMPLS = ("xla", "cudnn")
 # Sizes only. MLP width is 3 x d_model in every preset, as in LLaDA-8B (12288 = 3 x 4096).
 # Parameter counts (non-embedding, i.e. without wte and head):
 #   tiny  ~0.85M  (1.06M total with the tiny token space, vocab 800)
-#   small ~92.0M
+#   mini  ~11.5M  (18.7M with the compact token space, vocab 9344)
+#   base  ~27.3M  (36.8M with the compact token space)
+#   small ~92.0M  (106M with the compact space; 306M with the Dynin-Omni vocabulary)
 #   1b    ~0.981B
 #   8b    6.98B   (8.116B total at Dynin-Omni vocab 138752; 8.123B at 139520)
 _PRESET_SIZES: dict[str, dict[str, int]] = {
     "tiny": dict(d_model=128, n_layers=4, n_heads=4, head_dim=32, mlp_hidden=384),
+    "mini": dict(d_model=384, n_layers=6, n_heads=6, head_dim=64, mlp_hidden=1152),
+    "base": dict(d_model=512, n_layers=8, n_heads=8, head_dim=64, mlp_hidden=1536),
     "small": dict(d_model=768, n_layers=12, n_heads=12, head_dim=64, mlp_hidden=2304),
     "1b": dict(d_model=2048, n_layers=18, n_heads=16, head_dim=128, mlp_hidden=6144),
     "8b": dict(d_model=4096, n_layers=32, n_heads=32, head_dim=128, mlp_hidden=12288),

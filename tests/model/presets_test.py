@@ -39,6 +39,8 @@ def test_8b_upstream_totals():
 
 @pytest.mark.parametrize("name,vocab,lo,hi,non_embedding", [
     ("tiny", 800, 1e6, 5e6, False),      # with the tiny token space
+    ("mini", 800, 10e6, 13e6, True),     # between tiny and small, for LIBERO from scratch
+    ("base", 800, 25e6, 30e6, True),
     ("small", 800, 80e6, 120e6, True),   # backbone ~100M (embeddings scale with the token space)
     ("1b", V8, 0.9e9, 1.2e9, True),
 ])
@@ -55,10 +57,10 @@ def test_preset_sizes(name, vocab, lo, hi, non_embedding):
 def test_presets_differ_only_in_sizes():
     sizes = {"d_model", "n_layers", "n_heads", "head_dim", "mlp_hidden"}
     cfgs = [ModelConfig.preset(n, 1000) for n in PRESETS]
-    assert PRESETS == ("tiny", "small", "1b", "8b")
+    assert PRESETS == ("tiny", "mini", "base", "small", "1b", "8b")
     for f in dataclasses.fields(ModelConfig):
         if f.name not in sizes:
             assert len({getattr(c, f.name) for c in cfgs}) == 1, f.name
-    assert ModelConfig.tiny(1000) == cfgs[0] and ModelConfig.small(1000) == cfgs[1]
-    assert ModelConfig.b1(1000) == cfgs[2] and ModelConfig.b8(1000) == cfgs[3]
+    assert ModelConfig.tiny(1000) == cfgs[0] and ModelConfig.small(1000) == cfgs[3]
+    assert ModelConfig.b1(1000) == cfgs[4] and ModelConfig.b8(1000) == cfgs[5]
     assert ModelConfig.b8(1000, dtype="bfloat16").dtype == "bfloat16"
