@@ -138,9 +138,16 @@ class RunSection:
     resume_from: str = "latest"     # or "latest_valid": the newest complete, verified checkpoint step
     time_limit_s: float = 0.0       # stop (after a save) once this invocation ran this long; 0 = no limit
     deadline_unix: float = 0.0      # stop (after a save) at this wall-clock time (time.time()); 0 = none
+    # > 0: the run times its first updates (FIT_UPDATES after this invocation's start, inside the warm-up, where
+    # the lr does not depend on the horizon) and then sets optim.total_steps = run.max_steps to the updates that
+    # end training this many seconds after the invocation started, with run.save_every = a quarter of them (4
+    # checkpoints); the checkpoints then store that fixed horizon, which a resumed run keeps
+    fit_steps_to_s: float = 0.0
     tensorboard: bool = True
     progress: bool = True
 
+
+FIT_UPDATES = (5, 25)  # updates timed by run.fit_steps_to_s (after the first ones, which compile)
 
 _SECTIONS = {"model": ModelSection, "tokens": TokensSection, "layout": LayoutConfig,
              "objectives": ObjectivesSection, "optim": OptimSection, "data": DataSection,
@@ -166,6 +173,11 @@ class TrainConfig:
         if not 1 <= self.tokens.num_bins <= space.action_size:
             raise ValueError(f"tokens.num_bins={self.tokens.num_bins} must be in [1, "
                              f"action_size={space.action_size}] of token space {space.name!r}")
+        if self.run.fit_steps_to_s < 0:
+            raise ValueError(f"run.fit_steps_to_s={self.run.fit_steps_to_s} must be >= 0 (0 = fixed run.max_steps)")
+        if self.run.fit_steps_to_s > 0 and self.optim.warmup_steps < FIT_UPDATES[1]:
+            raise ValueError(f"run.fit_steps_to_s > 0 times updates {FIT_UPDATES[0]}..{FIT_UPDATES[1]} inside the "
+                             f"warm-up: optim.warmup_steps={self.optim.warmup_steps} must be >= {FIT_UPDATES[1]}")
         bins, sensors = self.data.proprio_bins, self.layout.sensor_lens
         if bins < 0:
             raise ValueError(f"data.proprio_bins={bins} must be >= 0 (0 = no proprio window)")

@@ -22,7 +22,8 @@ from dynin_jax import model as model_lib
 from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, mixture_loss
 from dynin_jax.train import sharding as sh
 from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, policy_meta, resolve_weights_path
-from dynin_jax.train.config import TrainConfig
+from dynin_jax.train import config as config_lib
+from dynin_jax.train.config import FIT_UPDATES, TrainConfig
 from dynin_jax.train.data_feed import BatchFeed, build_feed
 from dynin_jax.train.device_feed import DeviceFeed
 from dynin_jax.train.metrics import MetricsWriter
@@ -100,6 +101,20 @@ class Trainer:
         params, opt_state = jax.jit(init, out_shardings=(self.p_shard, self.o_shard))(key)
         return TrainState(params, opt_state, 0)
 
+    def set_schedule(self, total_steps: int, save_every: int) -> None:
+        """optim.total_steps = run.max_steps = total_steps and run.save_every: the cosine horizon that
+        `run.fit_steps_to_s` chose. The config becomes a fixed-horizon one (fit_steps_to_s = 0), which is what
+        checkpoints store; the optimizer state does not depend on the horizon, only the apply recompiles."""
+        d = self.cfg.to_dict()
+        d["optim"]["total_steps"] = d["run"]["max_steps"] = int(total_steps)
+        d["run"]["save_every"] = int(save_every)
+        d["run"]["fit_steps_to_s"] = 0.0
+        self.cfg = config_lib.from_dict(d)
+        self.tx = make_optimizer(self.cfg.optim)
+        self.lr = learning_rate_schedule(self.cfg.optim)
+        self.apply_fn = make_apply_fn(self.tx, self.lr, opt_shardings=self.o_shard,
+                                      offload_opt_state=self.cfg.optim.offload_opt_state)
+
     def restore_or_init(self) -> TrainState:
         found = self.ckpt.restore_latest(self.abstract_params_sharded, self.abstract_opt,
                                          mode=self.cfg.run.resume_from)
@@ -107,6 +122,9 @@ class Trainer:
             latest, (params, opt_state, meta) = found
             self._check_compatible(meta, os.path.join(self.ckpt.directory, str(latest)))
             log.info("resumed from %s/%d", self.ckpt.directory, latest)
+            saved = meta.get("config", {})
+            if self.cfg.run.fit_steps_to_s > 0 and saved and not saved["run"].get("fit_steps_to_s"):
+                self.set_schedule(saved["optim"]["total_steps"], saved["run"]["save_every"])  # fitted before
             return TrainState(params, opt_state, int(meta["step"]))
         state = self.init_state(jax.random.key(self.cfg.run.seed))
         if self.cfg.run.init_weights_from:
@@ -206,14 +224,26 @@ class MetricsWindow:
         return out
 
 
+def fitted_steps(seconds_left: float, seconds_per_update: float, done: int) -> int:
+    """Updates of a run that has `done` of them and `seconds_left` to go at `seconds_per_update` (5 % kept
+    for checkpoints and logging)."""
+    return done + max(1, int(0.95 * max(seconds_left, 0.0) / max(seconds_per_update, 1e-9)))
+
+
+def _write_config(cfg: TrainConfig, workdir: str) -> None:
+    tmp = os.path.join(workdir, "config.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(cfg.to_dict(), f, indent=2)
+    os.replace(tmp, os.path.join(workdir, "config.json"))
+
+
 def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
     """Train until `run.max_steps` optimizer updates; returns the last logged metrics."""
     os.makedirs(workdir, exist_ok=True)
     trainer = Trainer(cfg, workdir)
-    with open(os.path.join(workdir, "config.json.tmp"), "w") as f:
-        json.dump(cfg.to_dict(), f, indent=2)
-    os.replace(os.path.join(workdir, "config.json.tmp"), os.path.join(workdir, "config.json"))
     state = trainer.restore_or_init()
+    cfg = trainer.cfg  # a resumed fitted run: its fitted horizon
+    _write_config(cfg, workdir)
     n_params = model_lib.count_params(state.params)
     log.info("model %s: %.2fM params; mesh %s", cfg.model.preset, n_params / 1e6, dict(trainer.mesh.shape))
     writer = MetricsWriter(workdir, tensorboard=cfg.run.tensorboard and jax.process_index() == 0)
@@ -230,10 +260,37 @@ def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
                            cfg.objectives.bin_mae_beta)
     t0 = t_start = time.perf_counter()
     save_s = 0.0
+    fitting = cfg.run.fit_steps_to_s > 0  # a fresh run, or one stopped before it fitted its horizon
+    fit_window = (state.step + FIT_UPDATES[0], state.step + FIT_UPDATES[1])
+    if fitting and fit_window[1] > cfg.optim.warmup_steps:
+        log.warning("run.fit_steps_to_s: fitting at update %d, after the warm-up's %d: the updates since used the "
+                    "horizon %d", fit_window[1], cfg.optim.warmup_steps, cfg.optim.total_steps)
+    t_fit = None
     try:
         while state.step < cfg.run.max_steps:
             state, step_metrics = trainer.train_step(state)
             window.add(step_metrics)
+            if fitting and state.step in fit_window:
+                jax.block_until_ready(state.params)
+                if state.step == fit_window[0]:
+                    t_fit = time.perf_counter()
+                else:
+                    total = fitted_steps(cfg.run.fit_steps_to_s - (time.perf_counter() - t_start),
+                                         (time.perf_counter() - t_fit) / (fit_window[1] - fit_window[0]),
+                                         state.step)
+                    if total <= cfg.optim.warmup_steps:  # the warm-up already ran on: it has to finish
+                        log.warning("run.fit_steps_to_s=%s leaves %d updates, fewer than the %d of the warm-up; "
+                                    "training runs %d", cfg.run.fit_steps_to_s, total, cfg.optim.warmup_steps,
+                                    cfg.optim.warmup_steps + 1)
+                        total = cfg.optim.warmup_steps + 1
+                    trainer.set_schedule(total, max(1, -(-total // 4)))
+                    cfg, fitting = trainer.cfg, False
+                    _write_config(cfg, workdir)
+                    log.info("run.fit_steps_to_s=%s: %d updates (cosine horizon and max_steps)",
+                             cfg.run.fit_steps_to_s, total)
+                    if bar is not None:
+                        bar.total = total
+                        bar.refresh()
             if state.step % cfg.run.log_every == 0 or state.step == cfg.run.max_steps:
                 n_steps = window.steps
                 metrics = window.mean()

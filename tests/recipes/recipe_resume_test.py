@@ -147,7 +147,7 @@ def test_unknown_stage_is_an_error(tmp_path):
 
 # ---- collect for real, with a fake expert --------------------------------------------------------
 def _fake_collect_task(task_name, episodes, *, num_envs, image_size, backend="c", impl="jax", only_success=False,
-                       progress=None, renderer="auto"):
+                       progress=None, renderer="auto", init="fixed"):
     from dynin_jax.envs.mjx_libero.demo_writer import Demo
     suite, name = task_name.split("/")
     rng = np.random.default_rng(len(name))
@@ -157,7 +157,7 @@ def _fake_collect_task(task_name, episodes, *, num_envs, image_size, backend="c"
         a[:, 6] = np.sign(a[:, 6])
         imgs = rng.integers(0, 255, (T + 1, image_size, image_size, 3), dtype=np.uint8)
         yield Demo(suite, name, name.replace("_", " "), i, i != 1, imgs, imgs, a,
-                   np.zeros((T + 1, 8), np.float32), np.zeros((T + 1, 7), np.float32))
+                   np.zeros((T + 1, 8), np.float32), np.zeros((T + 1, 7), np.float32), index=i)
 
 
 def test_collect_stage_writes_source_and_resumes(tmp_path, monkeypatch):
