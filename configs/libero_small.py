@@ -34,7 +34,7 @@ import os
 
 import ml_collections
 
-from dynin_jax.config_variants import parse_variants
+from dynin_jax.config_variants import check_choice, parse_variants
 
 EXPOSURE = {"po": 0.65, "wm": 0.20, "tu": 0.05, "gp": 0.10}
 LAMBDAS = {"po": 1.0, "wm": 1.0, "tu": 1.0, "gp": 1.0}
@@ -48,8 +48,13 @@ def _setting(composition, decode, episodes=None, **extra):
 
 
 def get_config(arg: str = ""):
-    args = parse_variants(arg, {"tiny", "quick", "tokenizer", "suites", "tasks", "episodes", "steps",
-                                "ablation", "eval_episodes", "sim", "tok_downsample", "tok_seconds"})
+    args = parse_variants(arg, {"tiny": bool, "quick": bool, "tokenizer": str, "suites": str, "tasks": str,
+                                "episodes": int, "steps": int, "ablation": str, "eval_episodes": int, "sim": str,
+                                "tok_downsample": int, "tok_seconds": float})
+    check_choice("variant sim", args.get("sim", "c"), ("c", "warp", "hybrid"))
+    check_choice("variant tokenizer", args.get("tokenizer", "lfq"), ("lfq", "color_grid"))
+    check_choice("variant tok_downsample", args.get("tok_downsample", 8), (8, 16))
+    check_choice("variant ablation", args.get("ablation", ""), ("", "po_only", "no_cache", "tau_sweep"))
     tiny = bool(args.get("tiny"))
     c = ml_collections.ConfigDict()
     c.name = "libero_small" + ("_tiny" if tiny else "")
@@ -164,39 +169,32 @@ def get_config(arg: str = ""):
         c.collect.update(backend="c", renderer="warp", workers=n)
         c.evaluate.update(backend="c", renderer="warp", workers=n, worker_kind="process", num_envs=480,
                           envs_per_task=12)
-    elif sim != "c":
-        raise ValueError(f"sim={sim!r}; expected 'c' (C MuJoCo + CPU renderer), 'warp' (MJX-Warp on a GPU) or "
-                         f"'hybrid' (C MuJoCo + the MJX-Warp renderer)")
     if "tasks" in args:
         c.collect.tasks = str(args["tasks"]).replace("+", ",")
     if "episodes" in args:
-        n = int(args["episodes"])
+        n = args["episodes"]
         c.collect.episodes_per_task = n
         c.collect.heldout_per_task = min(c.collect.heldout_per_task, max(n - 1, 0))
     if sim in ("warp", "hybrid"):  # one batch per task: one render call per step for all of its episodes
         c.collect.num_envs = c.collect.episodes_per_task
     if "steps" in args:
-        n = int(args["steps"])
+        n = args["steps"]
         c.train.optim.total_steps = c.train.run.max_steps = n
         c.train.optim.warmup_steps = min(c.train.optim.warmup_steps, max(n // 10, 1))
     if "eval_episodes" in args:  # every rollout setting at N episodes per task
-        n = int(args["eval_episodes"])
+        n = args["eval_episodes"]
         c.evaluate.episodes = n
         c.evaluate.settings = [dict(s, episodes=None) for s in c.evaluate.settings]
-    if c.tokenizer.kind not in ("lfq", "color_grid"):
-        raise ValueError(f"tokenizer={c.tokenizer.kind!r}; expected 'lfq' or 'color_grid'")
     if "tok_downsample" in args:
         # x16: 64 tokens per 128 px frame instead of 256, so every layout is ~2.3x shorter (30.5 dB held-out
         # after 300 s on an H100, benchmarks/RESULTS.md issue 4); the colour-grid stand-in follows with patch 16
-        ds = int(args["tok_downsample"])
-        if ds not in (8, 16):
-            raise ValueError(f"tok_downsample={ds}; expected 8 or 16")
+        ds = args["tok_downsample"]
         size = int(c.train.data.image_size)
         c.tokenizer.config.model.downsample = ds
         c.tokenizer.patch = ds
         c.train.layout.image_tokens = (size // ds) ** 2
     if "tok_seconds" in args:  # tokenizer training budget (wall clock, compilation included)
-        c.tokenizer.config.run.time_limit_s = float(args["tok_seconds"])
+        c.tokenizer.config.run.time_limit_s = args["tok_seconds"]
 
     ablation = args.get("ablation", "")
     if ablation == "po_only":  # paper Table objective_ablation, first row: Policy-only Stage 2
@@ -216,7 +214,5 @@ def get_config(arg: str = ""):
         c.evaluate.settings = list(c.evaluate.settings) + [
             _setting("goal_guided", "bl7", episodes=None if tiny else 20, tau=t)
             for t in TAU_SWEEP if t != 0.9]
-    elif ablation:
-        raise ValueError(f"ablation={ablation!r}; expected 'po_only', 'no_cache' or 'tau_sweep'")
     c.ablation = ablation
     return c

@@ -44,8 +44,9 @@ def _tiny_policy_train_config() -> dict:
 
 
 def get_config(arg: str = ""):
-    args = parse_variants(arg, {"tiny", "policy", "suite", "tasks", "envs", "iterations", "chunks", "eta_den",
-                                "eta_step", "backend", "composition"})
+    args = parse_variants(arg, {"tiny": bool, "policy": str, "suite": str, "tasks": str, "envs": int,
+                                "iterations": int, "chunks": int, "eta_den": float, "eta_step": float,
+                                "backend": str, "composition": str})
     c = ml_collections.ConfigDict()
     c.kind = "rl"  # train.py dispatches on this to dynin_jax.rl.train.run
     c.policy = dict(checkpoint="", source="", composition="goal_guided", cache="prefix", token_temperature=0.0,
@@ -73,10 +74,10 @@ def get_config(arg: str = ""):
         c.env.tasks = tuple(f"{suite}/{i}" for i in range(10))
     if "tasks" in args:
         c.env.tasks = tuple(t for t in args["tasks"].split("+") if t)
-    for key, section, field, cast in (("envs", "env", "num_envs", int), ("iterations", "run", "iterations", int),
-                                      ("chunks", "env", "max_chunks", int), ("eta_den", "reward", "eta_den", float),
-                                      ("eta_step", "reward", "eta_step", float), ("backend", "env", "backend", str),
-                                      ("composition", "policy", "composition", str)):
+    for key, section, field in (("envs", "env", "num_envs"), ("iterations", "run", "iterations"),
+                                ("chunks", "env", "max_chunks"), ("eta_den", "reward", "eta_den"),
+                                ("eta_step", "reward", "eta_step"), ("backend", "env", "backend"),
+                                ("composition", "policy", "composition")):
         if key in args:
-            c[section][field] = cast(args[key])
+            c[section][field] = args[key]
     return c

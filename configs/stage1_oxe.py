@@ -22,11 +22,13 @@ schedule, 5.8k updates, lambda = (PO 1, WM 0.2, TU 0.05, GP 0.2).
 
 import ml_collections
 
-from dynin_jax.config_variants import parse_variants
+from dynin_jax.config_variants import check_choice, parse_variants
 
 
 def get_config(arg: str = ""):
-    args = parse_variants(arg, {"tiny", "segment", "preset", "data"})
+    args = parse_variants(arg, {"tiny": bool, "segment": int, "preset": str, "data": str})
+    check_choice("variant segment", args.get("segment", 1), (1, 2))
+    check_choice("variant data", args.get("data", "mcap"), ("mcap", "synthetic"))
     c = ml_collections.ConfigDict()
 
     c.model = dict(preset=args.get("preset", "8b"), dtype="bfloat16", param_dtype="float32",
@@ -49,7 +51,7 @@ def get_config(arg: str = ""):
     c.run = dict(max_steps=21800, log_every=10, save_every=500, keep=3, seed=0,
                  init_weights_from="", resume_from="latest", tensorboard=True, progress=True)
 
-    if str(args.get("segment", "1")) == "2":
+    if args.get("segment", 1) == 2:
         c.objectives.lambdas = {"po": 1.0, "wm": 0.2, "tu": 0.05, "gp": 0.2}
         c.optim.total_steps = 5800
         c.run.max_steps = 5800
@@ -68,8 +70,6 @@ def get_config(arg: str = ""):
             # same sizes, but generated RLDS (fractal, kuka, language_table, furniture_bench formats)
             # -> MCAP shards -> Grain pipeline; num_episodes > 0 asks for the generation
             c.data.update(source="mcap", path="data/cache/tiny_oxe")
-        elif args.get("data", "mcap") != "synthetic":
-            raise ValueError(f"data={args['data']!r}; expected 'synthetic' or 'mcap'")
         c.mesh = dict(data=-1, fsdp=1, tensor=1)
         c.run.update(max_steps=150, log_every=10, save_every=50, keep=2)
     return c

@@ -21,7 +21,8 @@ from dynin_jax.config_variants import parse_variants
 
 
 def get_config(arg: str = ""):
-    args = parse_variants(arg, {"tiny", "downsample", "bits", "size", "steps", "minutes", "batch", "ch"})
+    args = parse_variants(arg, {"tiny": bool, "downsample": int, "bits": int, "size": int, "steps": int,
+                                "minutes": float, "batch": int, "ch": int})
     c = ml_collections.ConfigDict()
     c.kind = "tokenizer"  # train.py dispatches on this to dynin_jax.tokenizers.vision.lfq_trainer.run
     c.model = dict(preset="small", downsample=8, ch=64, bits=13, num_res_blocks=2, num_groups=32,
@@ -51,10 +52,10 @@ def get_config(arg: str = ""):
                                 ("ch", "model", "ch"), ("size", "data", "image_size"),
                                 ("batch", "data", "batch_size")):
         if key in args:
-            c[section][field] = int(args[key])
+            c[section][field] = args[key]
     if "steps" in args:
-        c.optim.total_steps = c.run.max_steps = int(args["steps"])
+        c.optim.total_steps = c.run.max_steps = args["steps"]
         c.optim.warmup_steps = min(c.optim.warmup_steps, c.optim.total_steps // 10)
     if "minutes" in args:
-        c.run.time_limit_s = 60.0 * float(args["minutes"])
+        c.run.time_limit_s = 60.0 * args["minutes"]
     return c
