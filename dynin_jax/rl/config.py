@@ -9,6 +9,9 @@ Sections:
   reward      eta_den, eta_step, gamma
   ppo         `dynin_jax.rl.ppo.PPOConfig`
   run         iterations, logging, checkpoints, seed, progress bar
+
+Every field is checked when the sections are built (types in `config_section`, names and ranges here), so
+train.py rejects a bad config before it trains the on-the-fly policy or builds an environment.
 """
 
 from __future__ import annotations
@@ -16,7 +19,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from dynin_jax.config_variants import config_section, plain
+from dynin_jax.config_variants import ConfigError, check_choice, check_ranges, config_section, did_you_mean, plain
+from dynin_jax.envs.mjx_libero.env import INIT_MODES
+from dynin_jax.envs.mjx_libero.scene import CAMERAS
+from dynin_jax.envs.mjx_libero.tasks import get_task
+from dynin_jax.inference.compose import COMPOSITIONS
+from dynin_jax.inference.decode import CACHE_MODES
+from dynin_jax.rl.controller import TRACE_DTYPES
 from dynin_jax.rl.ppo import PPOConfig
 from dynin_jax.rl.rollout import RewardConfig
 
@@ -30,6 +39,11 @@ class PolicySection:
     token_temperature: float = 0.0      # 0 = argmax tokens; the controller samples from its own key
     execute_steps: int = 0              # actions of each chunk executed before replanning (0 = all)
     train: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        check_choice("policy.composition", self.composition, tuple(COMPOSITIONS))
+        check_choice("policy.cache", self.cache, CACHE_MODES)
+        check_ranges("policy", self, {"token_temperature": ">= 0", "execute_steps": ">= 0"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,10 +59,17 @@ class EnvSection:
 
     def __post_init__(self):
         if not self.tasks:
-            raise ValueError("env.tasks must name at least one task, e.g. ('libero_spatial/0',)")
-        if self.num_envs < 1 or self.max_chunks < 0 or self.image_size < 0:
-            raise ValueError(f"env.num_envs={self.num_envs} must be >= 1, env.max_chunks={self.max_chunks} "
-                             f"and env.image_size={self.image_size} >= 0")
+            raise ConfigError("env.tasks must name at least one task, e.g. ('libero_spatial/0',)")
+        for i, t in enumerate(self.tasks):
+            try:
+                get_task(t)
+            except ValueError as e:
+                raise ConfigError(f"env.tasks[{i}]: {e}") from None
+        check_ranges("env", self, {"num_envs": ">= 1", "max_chunks": ">= 0", "image_size": ">= 0"})
+        check_choice("env.backend", self.backend, ("c", "mjx"))
+        check_choice("env.impl", self.impl, ("jax", "warp"))
+        check_choice("env.camera", self.camera, CAMERAS)
+        check_choice("env.init", self.init, INIT_MODES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +77,10 @@ class ControllerSection:
     width: int = 64
     conf_prior: float = 4.0
     trace_dtype: str = "float32"
+
+    def __post_init__(self):
+        check_ranges("controller", self, {"width": ">= 1", "conf_prior": ">= 0"})
+        check_choice("controller.trace_dtype", self.trace_dtype, TRACE_DTYPES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +92,10 @@ class RunSection:
     seed: int = 0
     progress: bool = True
     tensorboard: bool = False
+
+    def __post_init__(self):
+        check_ranges("run", self, {"iterations": ">= 1", "log_every": ">= 1", "save_every": ">= 1", "keep": ">= 1",
+                                   "seed": ">= 0"})
 
 
 _SECTIONS = {"policy": PolicySection, "env": EnvSection, "controller": ControllerSection,
@@ -94,6 +123,17 @@ def from_dict(d: Mapping[str, Any]) -> RLConfig:
         raise ValueError(f"config kind={kind!r}; the remasking-controller run needs kind='rl'")
     unknown = [k for k in d if k not in _SECTIONS]
     if unknown:
-        raise ValueError(f"unknown rl config sections {unknown}; expected {sorted(_SECTIONS)}")
-    return RLConfig(**{name: config_section(name, cls, d.get(name, {}) or {}, "rl config")
-                        for name, cls in _SECTIONS.items()})
+        raise ConfigError(f"unknown rl config sections {unknown}; expected {sorted(_SECTIONS)}"
+                          f"{did_you_mean(unknown[0], _SECTIONS)}")
+    sections = {}
+    for name, cls in _SECTIONS.items():
+        try:
+            sections[name] = config_section(name, cls, d.get(name, {}) or {}, "rl config")
+        except ConfigError:
+            raise
+        except ValueError as e:  # PPOConfig / RewardConfig checks: their messages name the field
+            raise ConfigError(str(e)) from None
+    ppo = sections["ppo"]
+    check_ranges("ppo", ppo, {"value_coef": ">= 0", "entropy_coef": ">= 0", "value_clip": ">= 0",
+                              "max_grad_norm": "> 0", "target_kl": ">= 0"})
+    return RLConfig(**sections)

@@ -9,6 +9,10 @@ Field groups (documented in README "Configuration"):
   data        source, tokenizers, chunking, per-request batch size
   mesh        device mesh sizes (data, fsdp, tensor); -1 fills the remaining devices
   run         steps, logging, checkpointing, seed, weights-only initialisation
+
+Every field is checked when the sections are built (types against the annotations in
+`config_variants.config_section`, ranges and names in each section's `__post_init__`), so a bad config fails
+with a `ConfigError` naming the field before any work; files and devices are checked by `train/preflight.py`.
 """
 
 from __future__ import annotations
@@ -16,10 +20,15 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from dynin_jax.config_variants import config_section, plain
-from dynin_jax.model.config import ModelConfig
+from dynin_jax.config_variants import (ConfigError, check_choice, check_range, check_ranges, config_section, did_you_mean,
+                                      plain)
+from dynin_jax.model.config import ATTENTION_IMPLS, DTYPES, PRESETS, ModelConfig
+from dynin_jax.model.remat import check_policy_name
 from dynin_jax.objectives.layouts import LayoutConfig, Objective
 from dynin_jax.tokens import TokenSpace
+
+TOKEN_SPACES = ("dynin_omni", "tiny")  # the names TokenSpace.by_name knows
+RESUME_MODES = ("latest", "latest_valid")  # train/checkpoint.py RESUME_MODES (that module imports Orbax)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,11 +41,25 @@ class ModelSection:
     remat_policy: str = "none"
     overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
+    def __post_init__(self):
+        check_choice("model.preset", self.preset, PRESETS)
+        check_choice("model.dtype", self.dtype, tuple(DTYPES))
+        check_choice("model.param_dtype", self.param_dtype, tuple(DTYPES))
+        check_choice("model.attention_impl", self.attention_impl, ATTENTION_IMPLS)
+        try:
+            check_policy_name(self.remat_policy, field="model.remat_policy")
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+
 
 @dataclasses.dataclass(frozen=True)
 class TokensSection:
     space: str = "tiny"
     num_bins: int = 32
+
+    def __post_init__(self):
+        check_choice("tokens.space", self.space, TOKEN_SPACES)
+        check_range("tokens.num_bins", self.num_bins, ">= 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,15 +76,17 @@ class ObjectivesSection:
     po_goal_dropout: float = 0.0
 
     def __post_init__(self):
-        if not 0.0 <= self.po_goal_dropout < 1.0:
-            raise ValueError(f"objectives.po_goal_dropout={self.po_goal_dropout} must be in [0, 1)")
+        check_ranges("objectives", self, {"po_goal_dropout": "[0, 1)", "requests_per_step": ">= 1",
+                                          "bin_mae_beta": ">= 0", "mask_eps": "(0, 1)"})
         for group in ("exposure", "lambdas"):
             for k, v in getattr(self, group).items():
-                Objective.parse(k)
-                if v < 0:
-                    raise ValueError(f"objectives.{group}[{k!r}]={v} must be >= 0")
-        if self.requests_per_step < 1:
-            raise ValueError(f"objectives.requests_per_step={self.requests_per_step} must be >= 1")
+                try:
+                    Objective.parse(k)
+                except ValueError as e:
+                    raise ConfigError(f"objectives.{group}: {e}") from None
+                check_range(f"objectives.{group}[{k!r}]", v, ">= 0")
+        if not sum(self.exposure.values()) > 0:
+            raise ConfigError(f"objectives.exposure={dict(self.exposure)} must give some objective a ratio > 0")
 
     def lambda_of(self, obj: Objective) -> float:
         return float({Objective.parse(k): v for k, v in self.lambdas.items()}.get(obj, 1.0))
@@ -82,11 +107,12 @@ class OptimSection:
     offload_opt_state: bool = False  # keep Adam moments in pinned host memory between updates
 
     def __post_init__(self):
-        if self.accum_steps < 1:
-            raise ValueError(f"optim.accum_steps={self.accum_steps} must be >= 1")
-        if self.total_steps < 1 or self.warmup_steps < 0 or self.warmup_steps > self.total_steps:
-            raise ValueError(f"optim.warmup_steps={self.warmup_steps} must be in [0, optim.total_steps="
-                             f"{self.total_steps}] and total_steps >= 1")
+        check_ranges("optim", self, {"peak_lr": "> 0", "total_steps": ">= 1", "warmup_steps": ">= 0",
+                                     "end_lr_ratio": "[0, 1]", "b1": "[0, 1)", "b2": "[0, 1)", "eps": "> 0",
+                                     "weight_decay": ">= 0", "grad_clip": "> 0", "accum_steps": ">= 1"})
+        if self.warmup_steps > self.total_steps:
+            raise ConfigError(f"optim.warmup_steps={self.warmup_steps} must be in [0, optim.total_steps="
+                              f"{self.total_steps}]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,12 +138,26 @@ class DataSection:
     proprio_bins: int = 0
 
     def __post_init__(self):
-        if self.source not in ("synthetic", "mcap"):
-            raise ValueError(f"data.source={self.source!r}; expected 'synthetic' or 'mcap'")
-        if self.feed not in ("host", "device"):
-            raise ValueError(f"data.feed={self.feed!r}; expected 'host' or 'device'")
-        if self.batch_size < 1:
-            raise ValueError(f"data.batch_size={self.batch_size} must be >= 1")
+        check_choice("data.source", self.source, ("synthetic", "mcap"))
+        check_choice("data.feed", self.feed, ("host", "device"))
+        check_ranges("data", self, {"batch_size": ">= 1", "num_episodes": ">= 0", "image_size": ">= 1",
+                                    "episode_steps": ">= 0", "patch": ">= 1", "action_horizon": ">= 1",
+                                    "action_dim": ">= 1", "proprio_bins": ">= 0"})
+        for f in ("text_tokenizer", "vision_tokenizer"):
+            if not getattr(self, f):
+                raise ConfigError(f"data.{f} is empty; expected {'byte' if f[0] == 't' else 'color_grid'} "
+                                  "or a tokenizer path")
+        if self.source == "synthetic" and self.num_episodes < 1:
+            raise ConfigError(f"data.num_episodes={self.num_episodes} must be >= 1 for data.source='synthetic'")
+        if (self.source == "synthetic" or self.num_episodes > 0) and self.episode_steps < 2:
+            raise ConfigError(f"data.episode_steps={self.episode_steps} must be >= 2 for generated episodes "
+                              f"(data.source={self.source!r}, data.num_episodes={self.num_episodes})")
+        if self.source == "mcap" and not self.path:
+            raise ConfigError("data.source='mcap' needs data.path (the shard root written by "
+                              "python -m dynin_jax.data.convert --out)")
+        if self.vision_tokenizer == "color_grid" and self.image_size % self.patch:
+            raise ConfigError(f"data.image_size={self.image_size} is not a multiple of data.patch={self.patch} "
+                              "(the colour-grid tokenizer's cell)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,6 +165,14 @@ class MeshSection:
     data: int = -1
     fsdp: int = 1
     tensor: int = 1
+
+    def __post_init__(self):
+        sizes = {"data": self.data, "fsdp": self.fsdp, "tensor": self.tensor}
+        for k, v in sizes.items():
+            if v != -1 and v < 1:
+                raise ConfigError(f"mesh.{k}={v} must be positive, or -1 (fill the remaining devices)")
+        if sum(v == -1 for v in sizes.values()) > 1:
+            raise ConfigError(f"mesh: at most one of data/fsdp/tensor may be -1, got {sizes}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +188,11 @@ class RunSection:
     deadline_unix: float = 0.0      # stop (after a save) at this wall-clock time (time.time()); 0 = none
     tensorboard: bool = True
     progress: bool = True
+
+    def __post_init__(self):
+        check_ranges("run", self, {"max_steps": ">= 1", "log_every": ">= 1", "save_every": ">= 1", "keep": ">= 1",
+                                   "seed": ">= 0", "time_limit_s": ">= 0", "deadline_unix": ">= 0"})
+        check_choice("run.resume_from", self.resume_from, RESUME_MODES)
 
 
 _SECTIONS = {"model": ModelSection, "tokens": TokensSection, "layout": LayoutConfig,
@@ -160,12 +213,12 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.layout.action_len != self.data.action_horizon * self.data.action_dim:
-            raise ValueError(f"layout.action_len={self.layout.action_len} is not data.action_horizon*"
-                             f"data.action_dim={self.data.action_horizon}*{self.data.action_dim}")
+            raise ConfigError(f"layout.action_len={self.layout.action_len} is not data.action_horizon*"
+                              f"data.action_dim={self.data.action_horizon}*{self.data.action_dim}")
         space = self.token_space()
         if not 1 <= self.tokens.num_bins <= space.action_size:
-            raise ValueError(f"tokens.num_bins={self.tokens.num_bins} must be in [1, "
-                             f"action_size={space.action_size}] of token space {space.name!r}")
+            raise ConfigError(f"tokens.num_bins={self.tokens.num_bins} must be in [1, "
+                              f"action_size={space.action_size}] of token space {space.name!r}")
         bins, sensors = self.data.proprio_bins, self.layout.sensor_lens
         if bins < 0:
             raise ValueError(f"data.proprio_bins={bins} must be >= 0 (0 = no proprio window)")
@@ -178,6 +231,10 @@ class TrainConfig:
         if bins and (not space.num_sensor_types or bins > space.sensor_block_sizes[0]):
             raise ValueError(f"data.proprio_bins={bins} must be in [1, {space.sensor_block_sizes[:1] or 0}] (sensor "
                              f"block 0 of token space {space.name!r})")
+        try:
+            self.model_config()  # the preset with model.overrides: sizes, cuDNN needs, ...
+        except ValueError as e:
+            raise ConfigError(f"model: {e}") from None
 
     def token_space(self) -> TokenSpace:
         return TokenSpace.by_name(self.tokens.space)
@@ -198,8 +255,9 @@ def from_dict(d: Mapping[str, Any]) -> TrainConfig:
     d = dict(d)
     unknown = [k for k in d if k not in _SECTIONS]
     if unknown:
-        raise ValueError(f"unknown config sections {unknown}; expected {sorted(_SECTIONS)}")
+        raise ConfigError(f"unknown config sections {unknown}; expected {sorted(_SECTIONS)}"
+                          f"{did_you_mean(unknown[0], _SECTIONS)}")
     if "layout" not in d:
-        raise ValueError("config section 'layout' is required (image_tokens, instruction_len, action_len)")
+        raise ConfigError("config section 'layout' is required (image_tokens, instruction_len, action_len)")
     return TrainConfig(**{name: config_section(name, cls, d.get(name, {}) or {}, "config")
                           for name, cls in _SECTIONS.items()})

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from dynin_jax.config_variants import config_section
+from dynin_jax.config_variants import check_choice, check_ranges, config_section
 from dynin_jax.tokenizers.vision.magvit_config import MagvitConfig
 from dynin_jax.tokens import TokenSpace
 
@@ -48,6 +48,9 @@ class ModelSection:
 @dataclasses.dataclass(frozen=True)
 class TokensSection:
     space: str = "dynin_omni"
+
+    def __post_init__(self):
+        check_choice("tokens.space", self.space, ("dynin_omni", "tiny"))  # TokenSpace.by_name's names
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,9 +85,8 @@ class LossSection:
     def __post_init__(self):
         if self.entropy_mode not in ("bits", "codebook"):
             raise ValueError(f"loss.entropy_mode={self.entropy_mode!r}; expected 'bits' or 'codebook'")
-        for f in ("l1", "l2", "commit", "entropy"):
-            if getattr(self, f) < 0:
-                raise ValueError(f"loss.{f}={getattr(self, f)} must be >= 0")
+        check_ranges("loss", self, {"l1": ">= 0", "l2": ">= 0", "commit": ">= 0", "entropy": ">= 0",
+                                    "entropy_max_tokens": ">= 1", "entropy_temperature": "> 0"})
         if self.l1 == 0 and self.l2 == 0:
             raise ValueError("loss.l1 and loss.l2 are both 0: no reconstruction loss")
 
@@ -102,6 +104,8 @@ class OptimSection:
     grad_clip: float = 1.0
 
     def __post_init__(self):
+        check_ranges("optim", self, {"peak_lr": "> 0", "end_lr_ratio": "[0, 1]", "b1": "[0, 1)", "b2": "[0, 1)",
+                                     "eps": "> 0", "weight_decay": ">= 0", "grad_clip": "> 0"})
         if self.total_steps < 1 or not 0 <= self.warmup_steps <= self.total_steps:
             raise ValueError(f"optim.warmup_steps={self.warmup_steps} must be in [0, optim.total_steps="
                              f"{self.total_steps}] and total_steps >= 1")
@@ -124,6 +128,7 @@ class RunSection:
         for f in ("max_steps", "log_every", "eval_every", "save_every", "keep", "eval_batch"):
             if getattr(self, f) < 1:
                 raise ValueError(f"run.{f}={getattr(self, f)} must be >= 1")
+        check_ranges("run", self, {"time_limit_s": ">= 0", "seed": ">= 0"})
 
 
 _SECTIONS = {"model": ModelSection, "tokens": TokensSection, "data": DataSection, "loss": LossSection,
