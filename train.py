@@ -120,6 +120,7 @@ def _policy_config(d: dict, where: str = ""):
 def main(cfg_dict: dict):
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)  # Orbax logs every save step at INFO
+    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # "no TPU" at INFO on every start
     set_gpu_xla_flags()  # before JAX initialises its backend
     try:
         kind, cfg, policy_cfg = check_config(cfg_dict)

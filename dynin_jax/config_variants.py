@@ -197,8 +197,8 @@ def load_config_file(spec: str, flag: str = "--config") -> dict:
 
 
 def set_override(cfg: dict, key: str, text: str, flag: str) -> None:
-    """cfg[a][b][c] = text parsed as the type of the value there (`key` 'a.b.c'; `flag` names the override
-    in errors). Unknown keys are a ConfigError with the closest name; bools take true/false/1/0, ints and
+    """cfg[a][b][c] = text parsed as the type of the value there (`key` 'a.b.c', a list entry by its index;
+    `flag` names the override in errors). Unknown keys are a ConfigError with the closest name; bools take true/false/1/0, ints and
     floats their literals, lists JSON/Python lists or 'x,y', mappings JSON objects; an empty (None) value
     takes JSON or the text."""
     parts = key.split(".")
@@ -206,16 +206,21 @@ def set_override(cfg: dict, key: str, text: str, flag: str) -> None:
         raise ConfigError(f"{flag}: expected KEY=VALUE with a dotted KEY like optim.peak_lr")
     node = cfg
     for i, p in enumerate(parts):
-        here = ".".join(parts[:i + 1])
-        if not isinstance(node, dict):
-            raise ConfigError(f"{flag}: {'.'.join(parts[:i])} is a value, not a config section")
-        if p not in node:
+        where = ".".join(parts[:i])
+        if isinstance(node, list):  # a list entry by index: evaluate.settings.0.decode=bl7
+            if not (p.isdigit() and int(p) < len(node)):
+                raise ConfigError(f"{flag}: {where} is a list of {len(node)}; {p!r} is not an index of it")
+            p = int(p)
+        elif not isinstance(node, dict):
+            raise ConfigError(f"{flag}: {where} is a value, not a config section")
+        elif p not in node:
             close = closest_name(p, node)
             hint = f" (did you mean {'.'.join(parts[:i] + [close])!r}?)" if close else ""
-            raise ConfigError(f"{flag}: unknown key {here!r}{hint}")
-        if i < len(parts) - 1:
+            raise ConfigError(f"{flag}: unknown key {'.'.join(parts[:i + 1])!r}{hint}")
+        if i == len(parts) - 1:
+            node[p] = parse_value(key, text, node[p], flag)
+        else:
             node = node[p]
-    node[parts[-1]] = parse_value(key, text, node[parts[-1]], flag)
 
 
 def parse_value(key: str, text: str, current, flag: str):
@@ -248,7 +253,7 @@ def parse_value(key: str, text: str, current, flag: str):
         return type(current)(literal)
     if isinstance(current, dict):
         if not isinstance(literal, dict):
-            raise bad(f"a JSON object (a config section: or set one of its keys {key}.KEY=VALUE)")
+            raise bad(f"a JSON object like {{\"a\": 1}} (or set one key: {key}.KEY=VALUE)")
         return literal
     return literal
 

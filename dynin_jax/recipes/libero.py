@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import importlib.util
 import json
 import logging
 import os
@@ -27,8 +26,13 @@ import sys
 import time
 from typing import Sequence
 
-from dynin_jax.config_variants import plain
+import jax
+
+from dynin_jax.config_variants import ConfigError, check_choice, cli_error, load_config_file, set_override
 from dynin_jax.recipes import stages as st
+from dynin_jax.recipes.checks import check_recipe_config
+from dynin_jax.train.launch import set_gpu_xla_flags
+from dynin_jax.train.preflight import check_devices
 
 STAGES = ("collect", "tokenizer", "train", "evaluate", "report")
 # inputs whose change keeps a stage's finished units (it just does the missing ones); any other change
@@ -43,39 +47,22 @@ log = logging.getLogger("dynin_jax.recipes.libero")
 
 # ---- config -----------------------------------------------------------------------------------------
 def load_config(spec: str) -> dict:
-    """'configs/libero_small.py:tiny,ablation=po_only' -> the config as a plain dict."""
-    path, _, variant = spec.partition(":")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"--config {path}: no such file")
-    mod_spec = importlib.util.spec_from_file_location(f"_recipe_cfg_{abs(hash(path))}", path)
-    mod = importlib.util.module_from_spec(mod_spec)
-    mod_spec.loader.exec_module(mod)
-    cfg = mod.get_config(variant)
-    cfg = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
+    """'configs/libero_small.py:tiny,ablation=po_only' -> the config as a plain dict (ConfigError: no such
+    file, unknown or bad variant)."""
+    cfg = load_config_file(spec)
     cfg["config_spec"] = spec
-    return plain(cfg)
+    return cfg
 
 
 def apply_overrides(cfg: dict, overrides: Sequence[str]) -> dict:
-    """['train.optim.peak_lr=1e-4', 'evaluate.episodes=10'] (values parsed as JSON when they parse)."""
+    """['train.optim.peak_lr=1e-4', 'evaluate.episodes=10']: each value parsed as the type of the value it
+    replaces (config_variants.set_override); an unknown key or a bad value is a ConfigError naming the --set."""
     cfg = copy.deepcopy(cfg)
     for o in overrides:
         key, sep, value = o.partition("=")
         if not sep:
-            raise ValueError(f"--set {o!r}: expected section.key=value")
-        try:
-            v = json.loads(value)
-        except ValueError:
-            v = value
-        node = cfg
-        parts = key.split(".")
-        for p in parts[:-1]:
-            if not isinstance(node.get(p), dict):
-                raise ValueError(f"--set {o!r}: {p!r} is not a config section")
-            node = node[p]
-        if parts[-1] not in node:
-            raise ValueError(f"--set {o!r}: unknown key {key!r}")
-        node[parts[-1]] = v
+            raise ConfigError(f"--set {o}: expected SECTION.KEY=VALUE, e.g. train.optim.peak_lr=1e-4")
+        set_override(cfg, key, value, f"--set {o}")
     return cfg
 
 
@@ -585,12 +572,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = ap.parse_args(list(argv) if argv is not None else None)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)
-    from dynin_jax.train.launch import set_gpu_xla_flags
+    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # "no TPU" at INFO on every start
     set_gpu_xla_flags()  # before JAX initialises its backend
-    cfg = apply_overrides(load_config(a.config), a.set)
-    status = run_recipe(cfg, a.workdir, stages=[s for s in a.stages.split(",") if s],
-                        restart=[s for s in a.restart.split(",") if s], time_limit_s=a.time_limit_s,
-                        train_budget_s=a.train_budget_s)
+    stages, restart = [s for s in a.stages.split(",") if s], [s for s in a.restart.split(",") if s]
+    try:  # everything the user gave, checked before a stage runs or the workdir is made
+        if not stages:
+            raise ConfigError("--stages is empty; expected some of " + ",".join(STAGES))
+        for flag, names in (("--stages", stages), ("--restart", restart)):
+            for n in names:
+                check_choice(flag, n, STAGES)
+        for flag, v in (("--time-limit-s", a.time_limit_s), ("--train-budget-s", a.train_budget_s)):
+            if not v >= 0:
+                raise ConfigError(f"{flag} {v} must be >= 0 (0 = no limit)")
+        cfg = apply_overrides(load_config(a.config), a.set)
+        train = check_recipe_config(cfg, os.path.abspath(a.workdir), eval_kwargs=eval_kwargs)
+        check_devices(train, jax.device_count())
+    except ValueError as e:  # the checks raise nothing else for bad input; bugs keep their traceback
+        cli_error(ap.prog, e)
+    try:
+        status = run_recipe(cfg, a.workdir, stages=stages, restart=restart, time_limit_s=a.time_limit_s,
+                            train_budget_s=a.train_budget_s)
+    except st.InputsConflict as e:  # the workdir holds a stage started with other inputs
+        cli_error(ap.prog, e)
     print(json.dumps({"workdir": os.path.abspath(a.workdir), "status": status}))
     return 0 if all(v in ("ran", "skipped") for v in status.values()) else INCOMPLETE
 
