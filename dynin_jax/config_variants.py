@@ -37,10 +37,14 @@ def did_you_mean(name, options, cutoff: float = 0.6) -> str:
     return f"; did you mean {close!r}?" if close is not None else ""
 
 
+def error_line(prog: str, message) -> str:
+    """`prog: error: message` on one line (argparse's form)."""
+    return f"{prog}: error: " + " ".join(str(message).split())
+
+
 def cli_error(prog: str, message) -> typing.NoReturn:
-    """Print `prog: error: message` as one line on stderr and exit with status 2 (argparse's convention)."""
-    text = " ".join(str(message).split("\n")).strip()
-    print(f"{prog}: error: {text}", file=sys.stderr)
+    """Print `error_line(prog, message)` on stderr and exit with status 2 (argparse's convention)."""
+    print(error_line(prog, message), file=sys.stderr)
     raise SystemExit(2)
 
 

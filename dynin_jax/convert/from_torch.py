@@ -34,6 +34,7 @@ import jax
 import numpy as np
 
 from dynin_jax.convert import hf_config, keymap, orbax_io, rows, weights_io
+from dynin_jax.config_variants import error_line
 from dynin_jax.convert.errors import ConversionError
 from dynin_jax.model.config import DTYPES, PRESETS, ModelConfig
 from dynin_jax.model.layers import LAYER_PARAMS
@@ -241,7 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         if args.component == "vision":
@@ -251,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
                                         preset=args.preset, param_dtype=args.param_dtype, step=args.step,
                                         seed=args.seed)
     except ValueError as e:  # ConversionError and the config / tokenizer importers' ValueErrors
-        print(f"error: {e}", file=sys.stderr)
+        print(error_line(parser.prog, e), file=sys.stderr)
         return 2
     print(json.dumps(summary, default=str))
     return 0

@@ -31,6 +31,7 @@ import ml_dtypes
 import numpy as np
 
 from dynin_jax.convert import hf_config, keymap, orbax_io, weights_io
+from dynin_jax.config_variants import error_line
 from dynin_jax.convert.errors import ConversionError
 
 log = logging.getLogger("dynin_jax.convert")
@@ -154,13 +155,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         summary = export_checkpoint(args.ckpt_dir, args.out_dir, dtype=args.dtype, shard_size=args.shard_size,
                                     step=args.step, overwrite=args.overwrite)
     except ValueError as e:  # ConversionError and the config / tokenizer importers' ValueErrors
-        print(f"error: {e}", file=sys.stderr)
+        print(error_line(parser.prog, e), file=sys.stderr)
         return 2
     print(json.dumps(summary))
     return 0

@@ -211,8 +211,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("directory")
     p.add_argument("--ids", required=True, help="comma-separated token ids")
     args = p.parse_args(argv)
+    if not os.path.isfile(os.path.join(args.directory, "config.json")):
+        p.error(f"{args.directory}: no config.json (expected a directory written by dynin_jax.convert.to_torch)")
+    try:
+        ids = [int(i) for i in args.ids.split(",")]
+    except ValueError:
+        p.error(f"--ids {args.ids!r}: expected comma-separated integer token ids")
     model = LLaDAModelLM.from_pretrained(args.directory)
-    ids = torch.tensor([[int(i) for i in args.ids.split(",")]])
+    ids = torch.tensor([ids])
     with torch.no_grad():
         logits = model(ids)
     for pos, row in enumerate(logits[0]):

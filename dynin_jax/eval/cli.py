@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
 from dynin_jax.envs.mjx_libero.render import RENDERERS
-from dynin_jax.eval.config import NUM_INIT_STATES, EvalConfig, read_json_list
+from dynin_jax.eval.config import NUM_INIT_STATES, EvalConfig, check_source, read_json_list
+from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
 
 EXAMPLES = """examples:
   python evaluate.py --env mjx_libero --policy expert --suites spatial --episodes 10 --out runs/eval_expert
@@ -92,11 +94,31 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         deadline_unix=time.time() + args.time_limit_s if args.time_limit_s > 0 else 0.0)
 
 
+def checkpoint_sources(path: str) -> list[str] | None:
+    """The action-statistics sources of a checkpoint directory's latest (or a step directory's) step; None
+    when its meta cannot be read (loading the policy then reports why)."""
+    if not os.path.isdir(path):
+        return None
+    try:
+        directory, step = resolve_weights_path(path)
+        ck = Checkpointer(directory, keep=10**6)
+        try:
+            return list(ck.read_meta(step).get("action_stats") or {})
+        finally:
+            ck.close()
+    except CheckpointError:
+        return None
+
+
 def main(argv=None, **run_kw) -> int:
     args = parser().parse_args(argv)
     from dynin_jax.eval.runner import SetupError, run_evaluation
     try:
         cfg = config_from_args(args)
+        if cfg.policy == "checkpoint" and cfg.checkpoint and run_kw.get("policy") is None:
+            sources = checkpoint_sources(cfg.checkpoint)
+            if sources is not None:
+                check_source(cfg.source, sources, cfg.checkpoint)
     except ValueError as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2

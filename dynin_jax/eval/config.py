@@ -8,10 +8,11 @@ checked before any environment is built, so bad flags fail in seconds.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import os
 import re
 from typing import Any
+
+from dynin_jax.config_variants import did_you_mean
 
 POLICIES = ("checkpoint", "expert", "random")
 SCHEDULES = ("base", "threshold", "cosine", "controller")
@@ -120,8 +121,21 @@ class Unit:
 
 
 def _closest(name, options) -> str:
-    close = difflib.get_close_matches(str(name), [str(o) for o in options], n=1, cutoff=0.5)
-    return f"; did you mean {close[0]!r}?" if close else ""
+    return did_you_mean(name, options, cutoff=0.5)
+
+
+def check_source(source: str | None, available, checkpoint: str) -> None:
+    """--source against the action-statistics sources a checkpoint holds (`available`): needed when it holds
+    several, and then one of them."""
+    available = sorted(available)
+    if source is None:
+        if len(available) > 1:
+            raise ValueError(f"--checkpoint {checkpoint} holds action statistics for several sources "
+                             f"({', '.join(available)}); choose one with --source NAME")
+        return
+    if available and source not in available:
+        raise ValueError(f"--source {source!r}: --checkpoint {checkpoint} has action statistics for "
+                         f"{', '.join(available)}{_closest(source, available)}")
 
 
 def _tasks_module():

@@ -18,7 +18,9 @@ import time
 
 import numpy as np
 
-from .render import RENDERERS
+from .init_states import MAX_DEMOS_PER_TASK
+from .render import RENDERERS, check_size
+from .tasks import canonical_suite, suite_tasks
 
 
 def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: int, backend: str = "c",
@@ -82,12 +84,27 @@ def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: in
                        joint_pos=np.stack([f["robot0_joint_pos"][j] for f in frames[:T + 1]]).astype(np.float32))
 
 
+def select_tasks(suite: str, spec: str) -> tuple[str, list]:
+    """(full suite name, its TaskSpecs chosen by `spec`: comma-separated indices, '' = all); ValueError naming
+    --suite or --tasks (the CLIs' flags)."""
+    try:
+        suite = canonical_suite(suite)
+    except ValueError as e:
+        raise ValueError(f"--suite: {e}") from None
+    tasks = suite_tasks(suite)
+    parts = [p.strip() for p in spec.split(",") if p.strip()]
+    bad = [p for p in parts if not (p.isdigit() and int(p) < len(tasks))]
+    if bad:
+        raise ValueError(f"--tasks: {bad[0]!r} is not a task index of {suite} (0..{len(tasks) - 1})")
+    return suite, [tasks[int(p)] for p in parts] if parts else tasks
+
+
 def main(argv=None) -> int:
     from tqdm import tqdm
 
     from .demo_writer import DemoWriter
-    from .tasks import canonical_suite, suite_tasks
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m dynin_jax.envs.mjx_libero.collect", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", required=True,
                     help="libero_spatial | libero_object | libero_goal | libero_10 (or spatial/object/goal/long)")
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task (init states 0..N-1, at most 50)")
@@ -106,15 +123,24 @@ def main(argv=None) -> int:
                          "state used (init_states.demo_seed), so evaluation on the stored states is on unseen ones")
     ap.add_argument("--format", default=None, choices=(None, "mcap", "npz"))
     args = ap.parse_args(argv)
-    if args.init == "fixed" and not 1 <= args.episodes <= 50:
-        ap.error("--episodes must be in 1..50 (50 stored initial states per task; --init random takes more)")
-    try:
-        args.suite = canonical_suite(args.suite)
+    try:  # every flag, before the output directory is made
+        most = 50 if args.init == "fixed" else MAX_DEMOS_PER_TASK
+        if not 1 <= args.episodes <= most:
+            raise ValueError(f"--episodes must be in 1..{most} with --init {args.init} (50 stored initial states per "
+                             f"task; --init random takes more), got {args.episodes}")
+        if args.num_envs < 1:
+            raise ValueError(f"--num-envs must be >= 1, got {args.num_envs}")
+        args.suite, tasks = select_tasks(args.suite, args.tasks)
+        try:
+            check_size(args.image_size)
+        except ValueError as e:
+            raise ValueError(f"--image-size: {e}") from None
+        if args.impl == "warp" and args.backend != "mjx":
+            raise ValueError("--impl warp is an MJX implementation: use it with --backend mjx")
+        if args.renderer == "cpu" and args.impl == "warp":
+            raise ValueError("--impl warp renders with the MJX-Warp renderer; --renderer cpu needs --impl jax")
     except ValueError as e:
         ap.error(str(e))
-    tasks = suite_tasks(args.suite)
-    if args.tasks:
-        tasks = [tasks[int(i)] for i in args.tasks.split(",")]
     summary = {}
     t0 = time.time()
     with DemoWriter(args.out, args.suite, format=args.format) as writer, \

@@ -815,17 +815,22 @@ def main(argv=None) -> int:
     import json
     import time
 
-    from .tasks import suite_tasks
-    ap = argparse.ArgumentParser(description=main.__doc__)
+    from .collect import select_tasks
+    ap = argparse.ArgumentParser(prog="python -m dynin_jax.envs.mjx_libero.experts", description=main.__doc__)
     ap.add_argument("--suite", required=True)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--num-envs", type=int, default=25)
     ap.add_argument("--backend", default="c", choices=("c", "mjx"))
     ap.add_argument("--tasks", default="", help="comma-separated task indices (default: all 10)")
     args = ap.parse_args(argv)
-    tasks = suite_tasks(args.suite)
-    if args.tasks:
-        tasks = [tasks[int(i)] for i in args.tasks.split(",")]
+    try:
+        if not 1 <= args.episodes <= 50:
+            raise ValueError(f"--episodes must be in 1..50 (50 stored initial states per task), got {args.episodes}")
+        if args.num_envs < 1:
+            raise ValueError(f"--num-envs must be >= 1, got {args.num_envs}")
+        _, tasks = select_tasks(args.suite, args.tasks)
+    except ValueError as e:
+        ap.error(str(e))
     for task in tasks:
         t0 = time.time()
         try:

@@ -64,12 +64,14 @@ def load(task, nq: int) -> np.ndarray:
 
 
 def main(argv=None):
-    from .tasks import suite_tasks
-    ap = argparse.ArgumentParser(description=__doc__)
+    from .tasks import canonical_suite, suite_tasks
+    ap = argparse.ArgumentParser(prog="python -m dynin_jax.envs.mjx_libero.init_states", description=__doc__)
     ap.add_argument("--suite", required=True)
     args = ap.parse_args(argv)
-    from .tasks import canonical_suite
-    args.suite = canonical_suite(args.suite)
+    try:
+        args.suite = canonical_suite(args.suite)
+    except ValueError as e:
+        ap.error(f"--suite: {e}")
     os.makedirs(_DIR, exist_ok=True)
     out = {"seed": np.int64(BASE_SEED)}
     for t in suite_tasks(args.suite):

@@ -14,6 +14,10 @@ import sys
 
 import numpy as np
 
+from .render import check_size
+from .scene import CAMERAS
+from .tasks import get_task
+
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
     from PIL import Image, ImageDraw
@@ -80,7 +84,8 @@ def write_video(frames, path: str, fps: int = 10):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m dynin_jax.envs.mjx_libero.visualize", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("sheet")
     s.add_argument("--out", required=True)
@@ -90,9 +95,23 @@ def main(argv=None) -> int:
     v.add_argument("--num-envs", type=int, default=4)
     v.add_argument("--size", type=int, default=128)
     v.add_argument("--every", type=int, default=2)
-    v.add_argument("--camera", default="agentview")
+    v.add_argument("--camera", default="agentview", choices=CAMERAS)
     v.add_argument("--out", required=True, help=".gif (PIL) or .mp4 (imageio + ffmpeg)")
     args = ap.parse_args(argv)
+    try:  # every flag, before the output directory is made
+        for flag, check, value in (("--size", check_size, args.size), ("--task", get_task, getattr(args, "task", None))):
+            try:
+                if value is not None:
+                    check(value)
+            except ValueError as e:
+                raise ValueError(f"{flag}: {e}") from None
+        if args.cmd == "video":
+            if args.num_envs < 1 or args.every < 1:
+                raise ValueError(f"--num-envs and --every must be >= 1, got {args.num_envs} and {args.every}")
+            if not args.out.endswith((".gif", ".mp4")):
+                raise ValueError(f"--out {args.out}: expected a .gif or .mp4 file name")
+    except ValueError as e:
+        ap.error(str(e))
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     if args.cmd == "sheet":
         from PIL import Image

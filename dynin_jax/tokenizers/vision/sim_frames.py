@@ -35,7 +35,11 @@ def render_frames(suites, episodes: int, every: int, image_size: int, num_envs: 
 
 def main(argv=None) -> int:
     from tqdm import tqdm
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+    from dynin_jax.envs.mjx_libero.render import check_size  # lazily, as render_frames: tokenizers/ knows no envs
+    from dynin_jax.envs.mjx_libero.tasks import canonical_suite
+    ap = argparse.ArgumentParser(prog="python -m dynin_jax.tokenizers.vision.sim_frames", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suites", default="libero_spatial,libero_object")
     ap.add_argument("--episodes", type=int, default=2, help="episodes per task (>= 1; 10+ episodes overall "
                                                              "so that every 10th can be held out)")
@@ -43,9 +47,21 @@ def main(argv=None) -> int:
     ap.add_argument("--image-size", type=int, default=128)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    suites = [s for s in args.suites.split(",") if s]
+    try:  # every flag, before minutes of rendering
+        suites = [canonical_suite(s) for s in args.suites.split(",") if s]
+        if not suites:
+            raise ValueError("names no suite")
+    except ValueError as e:
+        ap.error(f"--suites: {e}")
     if args.episodes < 1 or args.every < 1:
         ap.error("--episodes and --every must be >= 1")
+    try:
+        check_size(args.image_size)
+    except ValueError as e:
+        ap.error(f"--image-size: {e}")
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(out_dir):
+        ap.error(f"--out {args.out}: directory {out_dir} does not exist")
     with tqdm(unit="ep", desc="render", file=sys.stderr) as bar:
         images, episode = render_frames(suites, args.episodes, args.every, args.image_size, progress=bar)
     tmp = args.out + ".tmp.npz"
