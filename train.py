@@ -36,8 +36,8 @@ KINDS = ("policy", "tokenizer", "rl")
 IMAGE_SOURCES = ("scenes", "reach", "frames")  # what the tokenizer trainer can make (image_sources.py)
 OVERRIDE_PREFIXES = ("--config.", "-config.")
 
-_CONFIG = flags.DEFINE_string("config", "configs/stage1_oxe.py:tiny",
-                              "Config file, optionally with :variant; override a field with --config.SECTION.KEY=VALUE.")
+_CONFIG = flags.DEFINE_string("config", "configs/stage1_oxe.py:tiny", "Config file, optionally with :variant; "
+                              "override a field with --config.SECTION.KEY=VALUE.")
 _WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Output directory (checkpoints, metrics).")
 _COORD = flags.DEFINE_string("coordinator", None, "host:port of process 0 for multi-host runs.")
 _NPROC = flags.DEFINE_integer("num_processes", None, "Number of processes (multi-host).")
@@ -59,7 +59,7 @@ def split_overrides(args: list[str]) -> tuple[list[tuple[str, str, str]], list[s
         else:
             key, sep, value = a[len(prefix):].partition("=")
             if not sep:
-                if i + 1 == len(args):
+                if i + 1 == len(args) or args[i + 1].startswith("--"):
                     raise ConfigError(f"{a}: expected a value (--config.{key}=VALUE)")
                 i += 1
                 value = args[i]
@@ -104,6 +104,9 @@ def check_config(cfg_dict: dict):
             raise ConfigError("rl config: policy.checkpoint is empty and policy.train gives no policy to train; "
                               "pass --config configs/rl_remask.py:policy=CKPT_DIR")
         return kind, cfg, _policy_config(dict(cfg.policy.train), "policy.train")
+    if {"collect", "train", "evaluate"} <= set(cfg_dict):
+        raise ConfigError(f"--config {_CONFIG.value} is a LIBERO recipe config; run it with "
+                          f"python -m dynin_jax.recipes.libero --config {_CONFIG.value} --workdir DIR")
     return kind, _policy_config({k: v for k, v in cfg_dict.items() if k != "kind"}), None
 
 

@@ -25,13 +25,13 @@ class ConfigError(ValueError):
     """A bad config value, variant, override or flag, named with what was expected (one line at a CLI)."""
 
 
-def closest_name(name, options, cutoff: float = 0.6) -> str | None:
+def closest_name(name, options, cutoff: float = 0.5) -> str | None:
     """The option most like `name` (difflib), or None."""
     close = difflib.get_close_matches(str(name), [str(o) for o in options], n=1, cutoff=cutoff)
     return close[0] if close else None
 
 
-def did_you_mean(name, options, cutoff: float = 0.6) -> str:
+def did_you_mean(name, options, cutoff: float = 0.5) -> str:
     """"; did you mean 'x'?" for the closest of `options`, or "" (appended to "unknown ..." messages)."""
     close = closest_name(name, options, cutoff)
     return f"; did you mean {close!r}?" if close is not None else ""
@@ -202,9 +202,9 @@ def load_config_file(spec: str, flag: str = "--config") -> dict:
 
 def set_override(cfg: dict, key: str, text: str, flag: str) -> None:
     """cfg[a][b][c] = text parsed as the type of the value there (`key` 'a.b.c', a list entry by its index;
-    `flag` names the override in errors). Unknown keys are a ConfigError with the closest name; bools take true/false/1/0, ints and
-    floats their literals, lists JSON/Python lists or 'x,y', mappings JSON objects; an empty (None) value
-    takes JSON or the text."""
+    `flag` names the override in errors). Unknown keys are a ConfigError with the closest name; bools take
+    true/false/1/0, ints and floats their literals, lists JSON/Python lists or 'x,y', mappings JSON objects;
+    an empty (None) value takes JSON or the text."""
     parts = key.split(".")
     if not key or not all(parts):
         raise ConfigError(f"{flag}: expected KEY=VALUE with a dotted KEY like optim.peak_lr")
@@ -276,7 +276,6 @@ def _literal(text: str):
 
 def plain(x):
     """Mappings -> dicts with str keys, lists/tuples -> lists, recursively (JSON/ml_collections-safe)."""
-    from collections.abc import Mapping
     if isinstance(x, Mapping):
         return {str(k): plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):

@@ -187,7 +187,8 @@ def _check_tokenizer_fits(tok: TokenizerSection, tcfg, train) -> None:
     size = train.data.image_size
     if tok.kind == "lfq":
         if tcfg.data.image_size != size:
-            raise ConfigError(f"tokenizer.config.data.image_size={tcfg.data.image_size} != train.data.image_size={size}")
+            raise ConfigError(f"tokenizer.config.data.image_size={tcfg.data.image_size} != "
+                              f"train.data.image_size={size}")
         per_image = tcfg.magvit_config().num_tokens(size, size)
         codes, vision = tcfg.magvit_config().codebook_size, TokenSpace.by_name(train.tokens.space).vision_size
         if codes > vision:

@@ -20,8 +20,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from dynin_jax.config_variants import (ConfigError, check_choice, check_range, check_ranges, config_section, did_you_mean,
-                                      plain)
+from dynin_jax.config_variants import (ConfigError, check_choice, check_range, check_ranges, config_section,
+                                      did_you_mean, plain)
 from dynin_jax.model.config import ATTENTION_IMPLS, DTYPES, PRESETS, ModelConfig
 from dynin_jax.model.remat import check_policy_name
 from dynin_jax.objectives.layouts import LayoutConfig, Objective

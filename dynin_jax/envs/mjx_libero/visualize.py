@@ -99,10 +99,12 @@ def main(argv=None) -> int:
     v.add_argument("--out", required=True, help=".gif (PIL) or .mp4 (imageio + ffmpeg)")
     args = ap.parse_args(argv)
     try:  # every flag, before the output directory is made
-        for flag, check, value in (("--size", check_size, args.size), ("--task", get_task, getattr(args, "task", None))):
+        checks = [("--size", check_size, args.size)]
+        if args.cmd == "video":
+            checks.append(("--task", get_task, args.task))
+        for flag, check, value in checks:
             try:
-                if value is not None:
-                    check(value)
+                check(value)
             except ValueError as e:
                 raise ValueError(f"{flag}: {e}") from None
         if args.cmd == "video":
