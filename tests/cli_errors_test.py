@@ -24,6 +24,7 @@ from dynin_jax.recipes.checks import PipelineSection, check_recipe_config
 from dynin_jax.rl import config as rl_config
 from dynin_jax.tokenizers.vision import sim_frames
 from dynin_jax.train import config as config_lib
+from dynin_jax.train import checkpoint
 from dynin_jax.train.checkpoint import save_weights
 from dynin_jax.train.data_feed import PIPELINE_DEFAULTS
 
@@ -85,6 +86,8 @@ def train_cli(*argv):
     ("stage1_oxe.py:tiny", ["--config.model.remat_policy=minimal_with_atention"],
      ["model.remat_policy='minimal_with_atention'", "did you mean 'minimal_with_attention'"]),
     ("stage1_oxe.py:tiny", ["--config.run.progress=maybe"], ["run.progress must be a bool"]),
+    ("stage1_oxe.py:tiny", ["--config.run.resume_from=latest_vaild"],
+     ["run.resume_from='latest_vaild'", "did you mean 'latest_valid'"]),
     ("stage1_oxe.py:tiny", ["--config.mesh.data=0"], ["mesh.data=0 must be positive, or -1"]),
     ("stage1_oxe.py:tiny", ["--config.run.init_weights_from=/nonexistent/ckpt"],
      ["run.init_weights_from='/nonexistent/ckpt'"]),
@@ -126,9 +129,13 @@ def test_train_batch_not_divisible_over_the_mesh(tmp_path, capsys):
 def test_train_overrides_keep_their_types(tmp_path):
     cfg = train.parse_flags(["train.py", "--config", STAGE1 + ":tiny", "--config.optim.peak_lr=1e-4",
                              "--config.run.max_steps", "7", "--config.run.progress=false",
-                             "--config.layout.sensor_lens=[3,4]", "--workdir", str(tmp_path)])
+                             "--config.objectives.lambdas.wm=0.5", "--workdir", str(tmp_path)])
     tc = config_lib.from_dict(cfg)
-    assert (tc.optim.peak_lr, tc.run.max_steps, tc.run.progress, tc.layout.sensor_lens) == (1e-4, 7, False, (3, 4))
+    assert (tc.optim.peak_lr, tc.run.max_steps, tc.run.progress, tc.objectives.lambdas["wm"]) == (1e-4, 7, False, 0.5)
+
+
+def test_resume_modes_match_the_checkpointer():
+    assert config_lib.RESUME_MODES == checkpoint.RESUME_MODES
 
 
 # ---- the LIBERO recipe -----------------------------------------------------------------------------------
