@@ -14,6 +14,7 @@ from typing import Any, Callable, Mapping
 
 from dynin_jax.config_variants import ConfigError, check_choice, check_ranges, config_section
 from dynin_jax.envs.mjx_libero import render
+from dynin_jax.envs.mjx_libero.init_states import MAX_DEMOS_PER_TASK
 from dynin_jax.envs.mjx_libero.tasks import SUITE_ALIASES, SUITES, suite_tasks
 from dynin_jax.eval import config as eval_config
 from dynin_jax.inference.compose import COMPOSITIONS
@@ -52,9 +53,12 @@ class CollectSection:
     only_success: bool
     workers: int
     source: str
+    init: str = "random"  # recipes/demos.py TaskJob.init: 'random' fresh layouts, 'fixed' the stored states
 
     def __post_init__(self):
-        check_ranges("collect", self, {"episodes_per_task": "[1, 50]", "num_envs": ">= 1", "workers": ">= 0"})
+        check_choice("collect.init", self.init, ("fixed", "random"))
+        most = 50 if self.init == "fixed" else MAX_DEMOS_PER_TASK  # stored states / demo seeds per task
+        check_ranges("collect", self, {"episodes_per_task": f"[1, {most}]", "num_envs": ">= 1", "workers": ">= 0"})
         if not 0 <= self.heldout_per_task < self.episodes_per_task:
             raise ConfigError(f"collect.heldout_per_task={self.heldout_per_task} must be in [0, "
                               f"collect.episodes_per_task={self.episodes_per_task})")
