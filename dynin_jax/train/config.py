@@ -192,7 +192,9 @@ class RunSection:
     def __post_init__(self):
         check_ranges("run", self, {"max_steps": ">= 1", "log_every": ">= 1", "save_every": ">= 1", "keep": ">= 1",
                                    "seed": ">= 0", "time_limit_s": ">= 0", "deadline_unix": ">= 0"})
-        check_choice("run.resume_from", self.resume_from, RESUME_MODES)
+        if self.resume_from not in RESUME_MODES:  # the Checkpointer's own wording, raised before any work
+            raise ConfigError(f"run.resume_from={self.resume_from!r} must be one of {list(RESUME_MODES)}"
+                              f"{did_you_mean(self.resume_from, RESUME_MODES)}")
 
 
 _SECTIONS = {"model": ModelSection, "tokens": TokensSection, "layout": LayoutConfig,
