@@ -48,7 +48,7 @@ def _setting(composition, decode, episodes=None, **extra):
 
 
 def get_config(arg: str = ""):
-    args = parse_variants(arg, {"tiny": bool, "quick": bool, "tokenizer": str, "suites": str, "tasks": str,
+    args = parse_variants(arg, {"tiny": bool, "quick": bool, "fast": bool, "tokenizer": str, "suites": str, "tasks": str,
                                 "episodes": int, "steps": int, "ablation": str, "eval_episodes": int, "sim": str,
                                 "tok_downsample": int, "tok_seconds": float})
     check_choice("variant sim", args.get("sim", "c"), ("c", "warp", "hybrid"))
@@ -61,8 +61,10 @@ def get_config(arg: str = ""):
     c.suites = args.get("suites", "all")  # "all" | "spatial+object" | ... (tasks.SUITE_ALIASES names)
 
     # ---- collect: scripted experts -> MCAP shards (envs/mjx_libero/collect.py, demo_writer.py) ----
+    # init='random': demos from fresh layouts (seeds disjoint from the stored states the evaluation starts from)
     c.collect = dict(episodes_per_task=50, heldout_per_task=5, tasks="", num_envs=10, image_size=128,
-                     backend="c", impl="jax", renderer="auto", only_success=True, workers=0, source="mjx_libero")
+                     backend="c", impl="jax", renderer="auto", only_success=True, workers=0, source="mjx_libero",
+                     init="random")
 
     # ---- vision tokenizer: configs/tokenizer_mjx.py's small LFQ, trained on the demo renders ----
     c.tokenizer = dict(
@@ -152,6 +154,37 @@ def get_config(arg: str = ""):
         c.evaluate.update(episodes=12)
         c.evaluate.settings = [dict(s, episodes=None) for s in c.evaluate.settings if s["decode"] == "bl7"]
         c.evaluate.offline.update(samples_per_episode=2, decodes=["bl7"], no_cache=False)
+    if args.get("fast"):
+        # The one-GPU LIBERO result (issue 31): <= 20 minutes of wall time for collect + tokenizer + train +
+        # evaluate on one H100. Demos from fresh layouts (init='random', 50 training + 2 held-out per task);
+        # evaluation from the 50 stored states per task, which no demo started from. The policy is trained
+        # from scratch, so it uses the compact token space (9344 ids: 37M parameters at `base` instead of
+        # 306M at `small` with the Dynin-Omni vocabulary), sees the robot state as a proprio window, reads its
+        # examples from accelerator memory (data.feed='device') and fits its cosine horizon to 540 s of
+        # training (run.fit_steps_to_s: 4 checkpoints, the success-versus-updates curve).
+        c.name = "libero_fast" + ("_tiny" if tiny else "")
+        c.train.data.update(feed="device", proprio_bins=32 if tiny else 256)
+        c.train.layout.sensor_lens = [8]  # LIBERO proprio: eef pos (3), eef axis-angle (3), fingers (2)
+        c.evaluate.offline.update(samples_per_episode=2, decodes=["bl7"], no_cache=False)
+        if tiny:  # the curve's path too: an earlier checkpoint (of the two a tiny run keeps)
+            c.evaluate.settings = list(c.evaluate.settings) + [_setting("goal_guided", "bl7", checkpoint=0)]
+        else:
+            c.suites = args.get("suites", "spatial")
+            c.collect.update(episodes_per_task=52, heldout_per_task=2, num_envs=13)
+            c.tokenizer.update(max_frames=30000)
+            c.tokenizer.config.model.downsample = 16
+            c.tokenizer.patch = 16
+            c.tokenizer.config.run.update(time_limit_s=150.0)
+            c.train.model.update(preset="base", scan_layers=False)
+            c.train.tokens = dict(space="compact", num_bins=32)
+            c.tokenizer.config.tokens = dict(space="compact")
+            c.train.layout.update(image_tokens=64, instruction_len=96)  # instructions <= 88 bytes + BOS, EOS
+            c.train.data.update(batch_size=64)
+            c.train.optim.update(peak_lr=5e-4, warmup_steps=300, total_steps=20000)
+            c.train.run.update(max_steps=20000, fit_steps_to_s=540.0, keep=5, log_every=100)
+            c.evaluate.update(episodes=50, num_envs=100, workers=14)
+            c.evaluate.settings = [_setting("goal_guided", "bl7"), _setting("action_only", "bl7")] + [
+                _setting("goal_guided", "bl7", episodes=10, checkpoint=k) for k in (0, 1, 2)]
     sim = args.get("sim", "c")
     if sim == "warp":
         # GPU machines without an OpenGL context (no EGL/OSMesa): MJX-Warp physics and its batch renderer for

@@ -22,6 +22,7 @@ import json
 from typing import Any
 
 CONTROL_NAMES = ("po", "wm", "tu", "gp", "soact", "eoact", "sosen", "eosen", "meta")
+SPACE_NAMES = ("dynin_omni", "tiny", "compact")  # TokenSpace.by_name
 OBJECTIVE_CONTROL = {"po": "po", "wm": "wm", "tu": "tu", "gp": "gp"}
 
 
@@ -118,6 +119,7 @@ class TokenSpace:
 
     @classmethod
     def by_name(cls, name: str, **kw) -> "TokenSpace":
+        """One of SPACE_NAMES."""
         makers = {"dynin_omni": cls.dynin_omni, "tiny": cls.tiny, "compact": cls.compact}
         if name not in makers:
             raise ValueError(f"unknown token space {name!r}; expected one of {sorted(makers)}")

@@ -447,8 +447,9 @@ class Recipe:
                 outputs.append(os.path.join(unit.dir, "results.json"))
                 continue
             unit.begin(inputs)
-            kwargs = eval_kwargs(s, e, checkpoint=self.checkpoint_dir, out=unit.dir, suites=suites,
-                                 tasks=self.cfg["collect"]["tasks"])
+            step = self.checkpoint_step(s.get("checkpoint"))
+            kwargs = eval_kwargs(s, e, checkpoint=os.path.join(self.checkpoint_dir, str(step)), out=unit.dir,
+                                 suites=suites, tasks=self.cfg["collect"]["tasks"])
             policy = self.setting_policy(s)
             if self.remaining_s() <= REPORT_MARGIN_S:
                 self.notes["evaluate"] = f"time limit before {s['name']}; run again to continue"
@@ -466,7 +467,8 @@ class Recipe:
             if not os.path.exists(path):
                 st.write_json(path, res)
             # a setting resumed after a time limit counts the wall time of its last part
-            short = {**{k: res.get(k) for k in ("per_suite", "macro_average", "episodes")}, "wall_s": round(wall_s, 2)}
+            short = {**{k: res.get(k) for k in ("per_suite", "macro_average", "episodes")}, "wall_s": round(wall_s, 2),
+                     "checkpoint_step": step}
             unit.finish(inputs, [path], short)
             summary["settings"][s["name"]] = short
             outputs.append(path)
@@ -488,23 +490,42 @@ class Recipe:
         outputs.append(os.path.join(off.dir, "offline.json"))
         return complete, summary, outputs
 
-    def base_policy(self):
-        """The trained checkpoint as a Policy (loaded once per invocation)."""
-        if getattr(self, "_policy", None) is None:
+    def checkpoint_step(self, index: int | None = None) -> int:
+        """The training step of kept checkpoint `index` (sorted by step; None or -1 = the final one)."""
+        from dynin_jax.train.checkpoint import Checkpointer
+        ck = Checkpointer(self.checkpoint_dir, keep=10**6)
+        try:
+            steps = ck.all_steps()
+        finally:
+            ck.close()
+        if not steps:
+            raise ValueError(f"no checkpoints in {self.checkpoint_dir}")
+        k = -1 if index is None else int(index)
+        if not -len(steps) <= k < len(steps):
+            raise ValueError(f"evaluate setting checkpoint={k}: the run kept {len(steps)} checkpoints (steps {steps})"
+                             "; raise train.run.keep or pick one of them")
+        return int(steps[k])
+
+    def base_policy(self, index: int | None = None):
+        """A kept checkpoint (default: the final one) as a Policy, loaded once per invocation."""
+        step = self.checkpoint_step(index)
+        cache = self.__dict__.setdefault("_policies", {})
+        if step not in cache:
             from dynin_jax.inference.policy import Policy
             # an LFQ run's data.vision_tokenizer is the tokenizer directory, which Policy resolves itself
-            self._policy = Policy.load(self.checkpoint_dir)
-        return self._policy
+            cache[step] = Policy.load(os.path.join(self.checkpoint_dir, str(step)))
+        return cache[step]
 
     def setting_policy(self, s: dict):
-        """A Policy over the same parameters with one setting's composition, decoding and execution
-        (cache='none' turns context reuse off; tau overrides the threshold of BL presets)."""
+        """A Policy over one kept checkpoint's parameters (s['checkpoint']: its index; default the final one) with
+        one setting's composition, decoding and execution (cache='none' turns context reuse off; tau overrides
+        the threshold of BL presets)."""
         import dataclasses
 
         from dynin_jax.inference.decode import DecodeSettings
         from dynin_jax.inference.policy import ExecutionSettings, Policy
         e = self.cfg["evaluate"]
-        p = self.base_policy()
+        p = self.base_policy(s.get("checkpoint"))
         decode = DecodeSettings.preset(s["decode"], cache=s.get("cache") or "prefix")
         tau = s.get("tau", e.get("tau"))
         if tau is not None and decode.action.kind == "threshold":

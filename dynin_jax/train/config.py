@@ -25,9 +25,8 @@ from dynin_jax.config_variants import (ConfigError, check_choice, check_range, c
 from dynin_jax.model.config import ATTENTION_IMPLS, DTYPES, PRESETS, ModelConfig
 from dynin_jax.model.remat import check_policy_name
 from dynin_jax.objectives.layouts import LayoutConfig, Objective
-from dynin_jax.tokens import TokenSpace
+from dynin_jax.tokens import SPACE_NAMES, TokenSpace
 
-TOKEN_SPACES = ("dynin_omni", "tiny")  # the names TokenSpace.by_name knows
 RESUME_MODES = ("latest", "latest_valid")  # train/checkpoint.py RESUME_MODES (that module imports Orbax)
 
 
@@ -58,7 +57,7 @@ class TokensSection:
     num_bins: int = 32
 
     def __post_init__(self):
-        check_choice("tokens.space", self.space, TOKEN_SPACES)
+        check_choice("tokens.space", self.space, SPACE_NAMES)
         check_range("tokens.num_bins", self.num_bins, ">= 1")
 
 

@@ -17,7 +17,7 @@ from typing import Any, Mapping
 
 from dynin_jax.config_variants import check_choice, check_ranges, config_section
 from dynin_jax.tokenizers.vision.magvit_config import MagvitConfig
-from dynin_jax.tokens import TokenSpace
+from dynin_jax.tokens import SPACE_NAMES, TokenSpace
 
 KIND = "tokenizer"
 
@@ -50,7 +50,7 @@ class TokensSection:
     space: str = "dynin_omni"
 
     def __post_init__(self):
-        check_choice("tokens.space", self.space, ("dynin_omni", "tiny"))  # TokenSpace.by_name's names
+        check_choice("tokens.space", self.space, SPACE_NAMES)
 
 
 @dataclasses.dataclass(frozen=True)
