@@ -163,6 +163,8 @@ def get_config(arg: str = ""):
         # examples from accelerator memory (data.feed='device') and fits its cosine horizon to 540 s of
         # training (run.fit_steps_to_s: 4 checkpoints, the success-versus-updates curve).
         c.name = "libero_fast" + ("_tiny" if tiny else "")
+        c.report = dict(title="LIBERO on mjx_libero: Dynin-Robotics from scratch in 20 minutes on one GPU "
+                              "(`fast` recipe)")
         c.train.data.update(feed="device", proprio_bins=32 if tiny else 256)
         c.train.layout.sensor_lens = [8]  # LIBERO proprio: eef pos (3), eef axis-angle (3), fingers (2)
         c.evaluate.offline.update(samples_per_episode=2, decodes=["bl7"], no_cache=False)
@@ -182,7 +184,9 @@ def get_config(arg: str = ""):
             c.train.data.update(batch_size=64)
             c.train.optim.update(peak_lr=5e-4, warmup_steps=300, total_steps=20000)
             c.train.run.update(max_steps=20000, fit_steps_to_s=540.0, keep=5, log_every=100)
-            c.evaluate.update(episodes=50, num_envs=100, workers=14)
+            # 10 lanes of 10 envs (one task each, slots refilled from the task's next stored state), one C MuJoCo
+            # process each: every task in flight at once, the policy queried for all 100 envs together
+            c.evaluate.update(episodes=50, num_envs=100, envs_per_task=10, workers=10)
             c.evaluate.settings = [_setting("goal_guided", "bl7"), _setting("action_only", "bl7")] + [
                 _setting("goal_guided", "bl7", episodes=10, checkpoint=k) for k in (0, 1, 2)]
     sim = args.get("sim", "c")

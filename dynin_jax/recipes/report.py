@@ -10,10 +10,11 @@ import glob
 import json
 import os
 
+from dynin_jax.recipes.demos import short_name
+from dynin_jax.recipes.report_figures import (OBJECTIVES, frame_strip, plot_curves, plot_success,
+                                              plot_success_curve)
 from dynin_jax.recipes.stages import read_json, write_json
 from dynin_jax.train.metrics import one_row_per_step
-
-OBJECTIVES = ("po", "wm", "gp", "tu")
 SECTIONS = ("## Commands and device time", "## Data", "## Vision tokenizer", "## Training",
             "## Offline metrics (held-out demos)", "## LIBERO success (mjx_libero rollouts)", "## Videos",
             "## Status")
@@ -35,53 +36,6 @@ def read_metrics(path: str) -> list[dict]:
     return one_row_per_step(rows)
 
 
-def plot_curves(rows: list[dict], path: str) -> str | None:
-    """PNG of the loss per objective (and the mixture loss) over optimizer steps."""
-    keys = [k for k in ("loss", *(f"{o}/loss" for o in OBJECTIVES)) if any(k in r for r in rows)]
-    if not keys:
-        return None
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
-    for k in keys:
-        pts = [(r["step"], r[k]) for r in rows if k in r]
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], label=k.replace("/loss", "") if k != "loss" else
-                "mixture (eq. stage1_loss)", lw=1.5 if k == "loss" else 1.0)
-    ax.set_xlabel("optimizer step")
-    ax.set_ylabel("masked-diffusion loss")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
-
-
-def plot_success(table: list[dict], suites: list[str], path: str) -> str | None:
-    if not table:
-        return None
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(suites) + 2), 4), dpi=110)
-    w = 0.8 / len(table)
-    x = np.arange(len(suites) + 1)
-    for i, row in enumerate(table):
-        vals = [100 * (row["per_suite"].get(s) or 0.0) for s in suites] + [100 * (row["macro"] or 0.0)]
-        ax.bar(x + i * w - 0.4 + w / 2, vals, w, label=row["name"])
-    ax.set_xticks(x, suites + ["macro"])
-    ax.set_ylabel("success (%)")
-    ax.set_ylim(0, 100)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
-
-
 def _f(x, nd=1, pct=False):
     if x is None:
         return "-"
@@ -90,7 +44,6 @@ def _f(x, nd=1, pct=False):
 
 def _per_suite(res: dict) -> dict:
     """{suite short name: success} from an evaluation summary (per_suite keys may be full or short)."""
-    from dynin_jax.recipes.demos import short_name
     return {short_name(k): v for k, v in (res.get("per_suite") or {}).items()}
 
 
@@ -118,8 +71,10 @@ def success_table(recipe) -> list[dict]:
         def mean(key):
             vals = [t[key] for t in per_task if isinstance(t.get(key), (int, float))]
             return sum(vals) / len(vals) if vals else None
+        marker = recipe.unit(f"evaluate/rollouts/{s['name']}").marker() or {}
         rows.append({"name": s["name"], "composition": s["composition"], "decode": s["decode"],
                      "extra": {k: v for k, v in s.items() if k not in ("name", "composition", "decode", "episodes")},
+                     "checkpoint_step": (marker.get("summary") or {}).get("checkpoint_step"),
                      "per_suite": _per_suite(res), "macro": res.get("macro_average"),
                      "evals_per_chunk": mean("evals_per_chunk"), "query_ms": mean("query_ms"),
                      "episodes": sum(int(t.get("episodes", 0)) for t in per_task), "wall_s": res.get("wall_s"),
@@ -128,7 +83,6 @@ def success_table(recipe) -> list[dict]:
 
 
 def write_report(recipe) -> list[str]:
-    from dynin_jax.recipes.demos import short_name
     root, cfg = recipe.root, recipe.cfg
     docs = os.path.join(root, "docs")
     os.makedirs(docs, exist_ok=True)
@@ -144,7 +98,7 @@ def write_report(recipe) -> list[str]:
                 None)
     if head is not None:
         L += [f"**Headline:** goal-guided (c) with BL7 decoding reaches {_f(head['macro'], pct=True)}% average "
-              f"success over {', '.join(suites)} (issue 11 goal: >= 80%; experts: "
+              f"success over {', '.join(suites)} ({head['episodes']} episodes; goal: >= 80%; experts: "
               + ", ".join(f"{short_name(k)} {_f(v, pct=True)}%" for k, v in summ["collect"].get("expert_success", {}).items())
               + ").", ""]
 
@@ -178,8 +132,18 @@ def write_report(recipe) -> list[str]:
     c = summ["collect"]
     L += [SECTIONS[1], ""]
     if c:
-        L += [f"Scripted-expert demos, {cfg['collect']['image_size']} px, init states 0..{cfg['collect']['episodes_per_task'] - 1}"
-              f" per task ({cfg['collect']['heldout_per_task']} held out), successful episodes only: "
+        col = cfg["collect"]
+        n_demo, n_held = col["episodes_per_task"], col["heldout_per_task"]
+        if col.get("init", "random") == "random":
+            L += [f"**Protocol.** Demos start from fresh layouts sampled from the tasks' placement regions with seeds "
+                  f"disjoint from the stored states' (`init_states.demo_seed`, recorded per demo in the shard "
+                  f"metadata); {n_demo - n_held} training demos per task (LIBERO uses 50). Evaluation trial i starts "
+                  f"from stored state i, so no evaluation episode starts where a demo did.", ""]
+        else:
+            L += [f"**Protocol.** Demos start from stored states 0..{n_demo - 1}, the states evaluation starts from: "
+                  "these success rates are on *seen* initial states.", ""]
+        L += [f"Scripted-expert demos, {col['image_size']} px, {n_demo} per task ({n_held} held out), successful "
+              f"episodes only: "
               f"{c.get('train_episodes')} training and {c.get('heldout_episodes')} held-out episodes; one source "
               f"`{cfg['collect']['source']}` with action statistics in `shards/{cfg['collect']['source']}/stats.json`.", "",
               "| suite | attempted | expert success | train | held-out |", "|---|---|---|---|---|"]
@@ -221,6 +185,11 @@ def write_report(recipe) -> list[str]:
         L.append(f"Training was {tr['stopped_early']} (`--train-budget-s`), so the learning-rate schedule, "
                  f"set for {tc['optim']['total_steps']} steps, did not finish.")
     rows = read_metrics(os.path.join(root, "train", "metrics.jsonl"))
+    timed = [r for r in rows if r.get("step_time_s")][1:]  # the first window holds compilation
+    if timed:
+        per = sum(r["step_time_s"] for r in timed) / len(timed)
+        L.append(f"Throughput after compilation: {1 / per:.1f} updates/s ({per * 1e3:.1f} ms per update, "
+                 f"{sum(r['tokens_per_s'] for r in timed) / len(timed) / 1e3:.0f}k tokens/s), on {tr.get('device', '')}.")
     png = plot_curves(rows, os.path.join(docs, "training_curves.png"))
     if png:
         written.append(png)
@@ -245,6 +214,13 @@ def write_report(recipe) -> list[str]:
             L.append(f"| {m['composition']} | {m['decode']} | {m['cache']} | {_f(m['acc_at_0.1'], 3)} | "
                      f"{_f(m['mae'], 4)} | {_f(m['token_acc'], 3)} | {_f(m['evals_per_chunk'], 2)} | "
                      f"{_f(m['query_ms'], 1)} |")
+        dims = [(m["composition"], m["decode"], m["mae_per_dim"]) for m in off.get("action", {}).values()
+                if m.get("mae_per_dim")]
+        if dims:
+            L += ["", "Normalized action error per dimension (MAE in [-1, 1] units; the gripper is the last):", "",
+                  "| composition | decode | dx | dy | dz | droll | dpitch | dyaw | gripper |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+            L += [f"| {c_} | {d_} | " + " | ".join(_f(x, 3) for x in v) + " |" for c_, d_, v in dims]
         if "wm" in off:
             L += ["", "| prediction | PSNR (dB) | SSIM | reference: copy | reference: tokenizer recon |",
                   "|---|---|---|---|---|"]
@@ -272,6 +248,16 @@ def write_report(recipe) -> list[str]:
         if png:
             written.append(png)
             L += ["", "![success per suite](success_per_suite.png)"]
+        curve = [(r["checkpoint_step"], r["macro"], r["episodes"]) for r in table
+                 if (r["composition"], r["decode"]) == ("goal_guided", "bl7") and set(r["extra"]) <= {"checkpoint"}
+                 and r["checkpoint_step"] is not None and r["macro"] is not None]
+        png = plot_success_curve(curve, os.path.join(docs, "success_vs_updates.png"), "goal-guided BL7")
+        if png:
+            written.append(png)
+            L += ["", "Success versus training updates (checkpoints of the same run, goal-guided BL7):", "",
+                  "| updates | success | episodes |", "|---|---|---|"]
+            L += [f"| {st} | {_f(m, pct=True)}% | {n} |" for st, m, n in sorted(curve)]
+            L += ["", "![success versus updates](success_vs_updates.png)"]
         if cfg.get("ablation"):
             L += ["", f"Ablation of this workdir: `{cfg['ablation']}`."]
     else:
@@ -282,6 +268,19 @@ def write_report(recipe) -> list[str]:
     L += [SECTIONS[6], ""]
     vids = sorted(glob.glob(os.path.join(root, "evaluate", "rollouts", "*", "videos", "**", "*.*"), recursive=True))
     vids = [v for v in vids if v.rsplit(".", 1)[-1].lower() in ("mp4", "gif", "webm")]
+    strips = []
+    for want in (True, False):  # a success and a failure of the headline setting, as frame strips
+        pick = next((v for v in vids if head is not None and f"{os.sep}{head['name']}{os.sep}" in v
+                     and ("success" in os.path.basename(v)) == want), None)
+        if pick is not None:
+            try:
+                png = frame_strip(pick, os.path.join(docs, f"rollout_{'success' if want else 'failure'}.png"))
+            except (ValueError, OSError):
+                continue
+            written.append(png)
+            strips.append(f"{'Success' if want else 'Failure'} (`{os.path.relpath(pick, root)}`, every 20th step):\n\n"
+                          f"![{'success' if want else 'failure'}]({os.path.basename(png)})\n")
+    L += strips
     L += [f"- [{os.path.relpath(v, os.path.join(root, 'evaluate', 'rollouts'))}]({os.path.relpath(v, docs)})"
           for v in vids[:40]] or ["_no videos yet._"]
     L.append("")

@@ -80,6 +80,31 @@ def test_report_has_every_section_and_reads_the_files(tmp_path):
     assert Recipe(cfg, str(tmp_path)).run(stages=["report"]) == {"report": "ran"}
 
 
+def test_report_of_the_fast_recipe_states_protocol_curve_and_strips(tmp_path):
+    from dynin_jax.eval.video import write_mp4
+    cfg = load_config(CFG + ":fast,tiny")
+    r = _fabricate(str(tmp_path), cfg)
+    off = json.loads((tmp_path / "evaluate" / "offline" / "offline.json").read_text())
+    off["action"]["action_only__bl7"]["mae_per_dim"] = [0.1, 0.2, 0.3, 0.04, 0.05, 0.06, 0.5]
+    st.write_json(str(tmp_path / "evaluate" / "offline" / "offline.json"), off)
+    for name, step in (("goal_guided__bl7", 8), ("goal_guided__bl7__checkpoint0", 4)):
+        st.Unit(str(tmp_path), f"evaluate/rollouts/{name}").finish({}, [], {"checkpoint_step": step})
+    rng = np.random.default_rng(0)  # a real rollout video: 45 frames of 16 px
+    frames = rng.integers(0, 255, (45, 16, 16, 3), dtype=np.uint8)
+    write_mp4(str(tmp_path / "evaluate" / "rollouts" / "goal_guided__bl7" / "videos" / "libero_spatial__0" /
+                  "ep00_success.mp4"), frames)
+    assert r.run(stages=["report"]) == {"report": "ran"}
+    md = (tmp_path / "docs" / "results.md").read_text()
+    assert "**Protocol.** Demos start from fresh layouts" in md and "2 training demos per task" in md
+    # the curve: settings 1 (final, step 8, 60 %) and 2 (checkpoint 0, step 4, 70 %) of the fabricated results
+    assert "| updates | success | episodes |\n|---|---|---|\n| 4 | 70.0% | 2 |\n| 8 | 60.0% | 2 |" in md
+    assert (tmp_path / "docs" / "success_vs_updates.png").stat().st_size > 1000
+    assert "| action_only | bl7 | 0.100 | 0.200 | 0.300 | 0.040 | 0.050 | 0.060 | 0.500 |" in md
+    strip = np.asarray(__import__("PIL.Image", fromlist=["Image"]).open(tmp_path / "docs" / "rollout_success.png"))
+    assert strip.shape == (16, 16 * 4, 3)  # frames 0, 20, 40 and the last (44)
+    assert "![success](rollout_success.png)" in md
+
+
 def test_eval_kwargs_make_a_valid_eval_config(tmp_path):
     from dynin_jax.eval import EvalConfig
     from dynin_jax.eval.config import units, validate
