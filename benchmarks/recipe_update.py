@@ -4,8 +4,10 @@ accelerator-resident feed (data.feed='device'), and the same grad fns and AdamW 
 
   python benchmarks/recipe_update.py                                   # configs/libero_small.py:fast shapes
   python benchmarks/recipe_update.py --presets mini,base,small --batches 32,64 --feeds device,device_only
+  python benchmarks/recipe_update.py --presets small --space dynin_omni --batches 32 --instruction-len 128 \\
+      --proprio-bins 0                                                 # the recipe before issue 31 (298 tokens)
   python benchmarks/recipe_update.py --presets tiny --space tiny --image-tokens 16 --episodes 8 --steps 12 \\
-      --batches 8 --updates 3 --dtype float32 --attention xla            # CPU smoke
+      --batches 8 --updates 3 --dtype float32 --attention xla --proprio-bins 32   # CPU smoke
 
 Episodes are random tokens of the recipe's sizes (image tokens per frame, instruction bytes, proprio window),
 so the layouts, the bank and the schedule are the recipe's. One JSON line per (preset, batch, feed): ms per
@@ -64,10 +66,10 @@ def train_config(args, preset: str, batch: int) -> config_lib.TrainConfig:
     d = load_config(os.path.join(ROOT, "configs", "libero_small.py") + ":fast")["train"]
     d["model"].update(preset=preset, dtype=args.dtype, attention_impl=args.attention)
     d["tokens"]["space"] = args.space
-    d["layout"].update(image_tokens=args.image_tokens)
+    d["layout"].update(image_tokens=args.image_tokens, instruction_len=args.instruction_len,
+                       sensor_lens=[8] if args.proprio_bins else [])
     d["data"].update(batch_size=batch, source="synthetic", num_episodes=1, episode_steps=8,  # feed set below
-                     vision_tokenizer="color_grid",
-                     proprio_bins=32 if args.space == "tiny" else 256)
+                     vision_tokenizer="color_grid", proprio_bins=args.proprio_bins)
     d["run"].update(fit_steps_to_s=0.0, progress=False, tensorboard=False)
     return config_lib.from_dict(d)
 
@@ -103,7 +105,8 @@ def run_one(args, preset: str, batch: int, episodes) -> None:
     space = trainer.space
     stats = {"mjx_libero": ActionStats.from_data(np.concatenate([e.actions for e in episodes]))}
     sampler = ExampleSampler(episodes, stats, space, cfg.tokens.num_bins, cfg.data.action_horizon,
-                             cfg.layout.tu_frames, proprio_spec(episodes, cfg.data.proprio_bins))
+                             cfg.layout.tu_frames,
+                             proprio_spec(episodes, cfg.data.proprio_bins) if cfg.data.proprio_bins else None)
     t0 = time.perf_counter()
     bank = SampleBank.build(sampler, trainer.layouts)
     bank_s = time.perf_counter() - t0
@@ -150,6 +153,8 @@ def main(argv=None):
     p.add_argument("--feeds", default=",".join(FEEDS))
     p.add_argument("--space", default="compact")
     p.add_argument("--image-tokens", type=int, default=64)
+    p.add_argument("--instruction-len", type=int, default=96, help="128: the layout before the fast recipe")
+    p.add_argument("--proprio-bins", type=int, default=256, help="0: no proprio window (the layout before it)")
     p.add_argument("--episodes", type=int, default=500)
     p.add_argument("--steps", type=int, default=130, help="mean transitions per episode")
     p.add_argument("--dtype", default="bfloat16")

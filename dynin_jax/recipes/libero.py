@@ -610,6 +610,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_devices(train, jax.device_count())
     except ValueError as e:  # the checks raise nothing else for bad input; bugs keep their traceback
         cli_error(ap.prog, e)
+    if not jax.config.jax_compilation_cache_dir:  # every evaluation setting builds its own decoders: the
+        # programs of an earlier setting (or an earlier invocation) load from disk instead of compiling again
+        jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.abspath(a.workdir), ".jax_cache"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     try:
         status = run_recipe(cfg, a.workdir, stages=stages, restart=restart, time_limit_s=a.time_limit_s,
                             train_budget_s=a.train_budget_s)
