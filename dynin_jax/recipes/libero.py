@@ -391,6 +391,8 @@ class Recipe:
         cfg = config_lib.from_dict(tc)
         st.write_json(os.path.join(self.train_dir, "train_config.json"), tc)
         last = run_train(cfg, self.train_dir)
+        if cfg.run.fit_steps_to_s > 0:  # the horizon the run fitted to its time (train/config.json, as it ran)
+            cfg = config_lib.from_dict(st.read_json(os.path.join(self.train_dir, "config.json")))
         ck = Checkpointer(os.path.join(self.train_dir, "checkpoints"))
         try:
             step = ck.latest_step()

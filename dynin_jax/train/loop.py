@@ -283,11 +283,11 @@ def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
                                     "training runs %d", cfg.run.fit_steps_to_s, total, cfg.optim.warmup_steps,
                                     cfg.optim.warmup_steps + 1)
                         total = cfg.optim.warmup_steps + 1
+                    log.info("run.fit_steps_to_s=%s: %d updates (cosine horizon and max_steps)",
+                             cfg.run.fit_steps_to_s, total)
                     trainer.set_schedule(total, max(1, -(-total // 4)))
                     cfg, fitting = trainer.cfg, False
                     _write_config(cfg, workdir)
-                    log.info("run.fit_steps_to_s=%s: %d updates (cosine horizon and max_steps)",
-                             cfg.run.fit_steps_to_s, total)
                     if bar is not None:
                         bar.total = total
                         bar.refresh()

@@ -85,3 +85,28 @@ def test_no_budget_trains_to_max_steps(tmp_path, fake_train):
 def test_negative_budget_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="train_budget_s"):
         _recipe(tmp_path, train_budget_s=-1.0)
+
+
+def test_a_fitted_run_finishes_the_stage_at_its_fitted_horizon(tmp_path, fake_train, monkeypatch):
+    """train.run.fit_steps_to_s: the loop chose 30 updates (its config.json says so); the stage is done at step 30,
+    not 'incomplete at step 30 of the 1000 the recipe config names' (the first GPU run of the fast recipe)."""
+    import json
+
+    import dynin_jax.train.loop as loop_mod
+    loop = fake_train(step=30)
+
+    def fitted_run(cfg, workdir):
+        d = cfg.to_dict()
+        d["optim"]["total_steps"] = d["run"]["max_steps"] = 30
+        d["run"]["fit_steps_to_s"] = 0.0
+        os.makedirs(workdir, exist_ok=True)
+        with open(os.path.join(workdir, "config.json"), "w") as f:
+            json.dump(d, f)
+        return loop.run(cfg, workdir)
+    monkeypatch.setattr(loop_mod, "run", fitted_run)
+    cfg = load_config(os.path.join(ROOT, "configs", "libero_small.py") + ":tiny")
+    cfg["train"]["optim"].update(warmup_steps=25, total_steps=1000)
+    cfg["train"]["run"].update(max_steps=1000, fit_steps_to_s=100.0)
+    done, summary, outs = Recipe(cfg, str(tmp_path)).stage_train()
+    assert done and summary["step"] == 30 and "stopped_early" not in summary
+    assert outs[0].endswith(os.path.join("checkpoints", "30"))
