@@ -1,13 +1,18 @@
 r"""End-to-end LIBERO recipe on mjx_libero (issue 11): expert demos -> small LFQ vision tokenizer ->
 `small` Dynin-Robotics policy with the four-objective mixture -> rollouts and offline metrics -> report.
 
-Run (tiny, CPU, the whole recipe in a few minutes; 1 task, a few demos, a few steps):
+Run (one H100, ~18 minutes for collect + tokenizer + train + evaluate: LIBERO-Spatial from 50 random-layout demos
+per task, evaluated on the 50 stored initial states per task; 58.2 % goal-guided BL7 in benchmarks/RESULTS.md):
+  python -m dynin_jax.recipes.libero --config configs/libero_small.py:fast --workdir runs/libero_fast
+  ... :fast,train_s=1800 (more GPU time for training), :fast,suites=all (four suites), :fast,episodes=202 (200 demos)
+Run (tiny, CPU, the whole recipe in a few minutes; 1 task, a few demos, a few steps; `fast,tiny`: its data path):
   python -m dynin_jax.recipes.libero --config configs/libero_small.py:tiny --workdir runs/libero_tiny
 Run (one GPU; each stage resumes, so a killed command is simply run again):
   python -m dynin_jax.recipes.libero --config configs/libero_small.py --workdir runs/libero_small
   python -m dynin_jax.recipes.libero ... --stages collect,tokenizer --time-limit-s 540   # <= 10 min calls
 
-Variants (comma-separated): `tiny`; `quick` (sized for one GPU machine hold of ~25 min: 24 demos per task, 1.5k
+Variants (comma-separated): `tiny`; `fast` (above); `train_s=N` (seconds of policy training, the cosine horizon
+fitted to them); `quick` (sized for one GPU machine hold of ~25 min: 24 demos per task, 1.5k
 updates, the two BL7 compositions at 12 rollouts per task); `tokenizer=lfq|color_grid` (tiny default color_grid,
 full lfq); `suites=all|spatial+object|...` (`all` = every suite mjx_libero registers when the recipe runs);
 `tasks=0+3` (task indices per suite); `tok_downsample=8|16` (LFQ downsampling: 256 or 64 image tokens per
@@ -27,7 +32,8 @@ the demos (one `mjx_libero` source: per-suite q01/q99 would need a source name a
 Open in the paper, chosen here: training from scratch (no Stage-1 checkpoint at `small`), so AdamW
 peak 3e-4 with 1k warm-up instead of 2e-5; PO goal dropout 0.25 so one checkpoint serves both the
 action-only (a) and goal-guided (c) compositions; the agentview camera only (Policy.act takes one
-image); 45 training + 5 held-out demos per task (init states 0-44 / 45-49).
+image); 45 training + 5 held-out demos per task, from random layouts (`collect.init='random'`; 'fixed' starts
+them from the stored states the evaluation uses).
 """
 
 import os
@@ -50,7 +56,7 @@ def _setting(composition, decode, episodes=None, **extra):
 def get_config(arg: str = ""):
     args = parse_variants(arg, {"tiny": bool, "quick": bool, "fast": bool, "tokenizer": str, "suites": str, "tasks": str,
                                 "episodes": int, "steps": int, "ablation": str, "eval_episodes": int, "sim": str,
-                                "tok_downsample": int, "tok_seconds": float})
+                                "tok_downsample": int, "tok_seconds": float, "train_s": float})
     check_choice("variant sim", args.get("sim", "c"), ("c", "warp", "hybrid"))
     check_choice("variant tokenizer", args.get("tokenizer", "lfq"), ("lfq", "color_grid"))
     check_choice("variant tok_downsample", args.get("tok_downsample", 8), (8, 16))
@@ -232,6 +238,10 @@ def get_config(arg: str = ""):
         c.train.layout.image_tokens = (size // ds) ** 2
     if "tok_seconds" in args:  # tokenizer training budget (wall clock, compilation included)
         c.tokenizer.config.run.time_limit_s = args["tok_seconds"]
+    if "train_s" in args:  # the policy's training time: its cosine horizon is fitted to it (run.fit_steps_to_s)
+        c.train.run.fit_steps_to_s = args["train_s"]
+        c.train.optim.warmup_steps = max(c.train.optim.warmup_steps, 25)
+        c.train.run.keep = max(c.train.run.keep, 5)
 
     ablation = args.get("ablation", "")
     if ablation == "po_only":  # paper Table objective_ablation, first row: Policy-only Stage 2
