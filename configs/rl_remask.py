@@ -52,7 +52,7 @@ def get_config(arg: str = ""):
     c.policy = dict(checkpoint="", source="", composition="goal_guided", cache="prefix", token_temperature=0.0,
                     execute_steps=0, train={})
     c.env = dict(tasks=("libero_spatial/0",), num_envs=16, backend="c", impl="jax", image_size=0,
-                 camera="agentview", init="fixed", max_chunks=0)
+                 camera="agentview", init="random", max_chunks=0)
     c.controller = dict(width=64, conf_prior=4.0, trace_dtype="float32")
     # eta_den: 35 evaluations cost 0.35 per chunk, well under the success reward of 1
     c.reward = dict(eta_den=0.01, eta_step=0.0, gamma=0.99)

@@ -8,7 +8,7 @@ import numpy as np
 OBJECTIVES = ("po", "wm", "gp", "tu")
 
 
-def _pyplot():
+def pyplot():
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -20,7 +20,7 @@ def plot_curves(rows: list[dict], path: str) -> str | None:
     keys = [k for k in ("loss", *(f"{o}/loss" for o in OBJECTIVES)) if any(k in r for r in rows)]
     if not keys:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     for k in keys:
         pts = [(r["step"], r[k]) for r in rows if k in r]
@@ -40,7 +40,7 @@ def plot_curves(rows: list[dict], path: str) -> str | None:
 def plot_success(table: list[dict], suites: list[str], path: str) -> str | None:
     if not table:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(suites) + 2), 4), dpi=110)
     w = 0.8 / len(table)
     x = np.arange(len(suites) + 1)
@@ -61,7 +61,7 @@ def plot_success_curve(points: list[tuple[int, float, int]], path: str, label: s
     """points: (training update, success in [0, 1], episodes) of one composition/decode at several checkpoints."""
     if len(points) < 2:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     pts = sorted(points)
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
     ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-", label=label)

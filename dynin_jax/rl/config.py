@@ -54,7 +54,7 @@ class EnvSection:
     impl: str = "jax"
     image_size: int = 0                 # 0 = the policy's data.image_size
     camera: str = "agentview"
-    init: str = "fixed"
+    init: str = "random"  # PPO rollouts from fresh layouts: the 50 stored states stay for evaluation
     max_chunks: int = 0                 # horizon in chunks; 0 = the task's step limit
 
     def __post_init__(self):

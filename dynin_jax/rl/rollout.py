@@ -116,7 +116,8 @@ def collect_episodes(policy, env, key, *, reward: RewardConfig, camera: str = "a
         if not alive.any():
             break
         # the policy speaks the training data's interface (gripper 1 = open); the env's gripper +1 closes
-        actions = env_actions_from_standard(policy.act(_env_image(obs, camera), text,
+        proprio = np.asarray(obs["state"], np.float32) if getattr(policy, "needs_proprio", False) else None
+        actions = env_actions_from_standard(policy.act(_env_image(obs, camera), text, proprio=proprio,
                                                        key=jax.random.fold_in(k_act, c)))
         out = policy.last_output
         tr = jax.device_get(out.trace)

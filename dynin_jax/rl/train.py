@@ -87,9 +87,10 @@ def advantages(tr, values: np.ndarray, num_envs: int, lam: float) -> tuple[np.nd
 
 
 def run(cfg: config_lib.RLConfig | Mapping[str, Any], workdir: str, *, policy_checkpoint: str | None = None,
-        envs: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        envs: Mapping[str, Any] | None = None, on_save=None) -> dict[str, Any]:
     """Train (or resume) the controller for `run.iterations` iterations; returns the last metrics row.
-    policy_checkpoint overrides `policy.checkpoint`; envs: {task: Env} to reuse (tests, benchmarks)."""
+    policy_checkpoint overrides `policy.checkpoint`; envs: {task: Env} to reuse (tests, benchmarks);
+    on_save(iteration, controller params) is called with the in-memory parameters of every saved iteration."""
     from dynin_jax.train.checkpoint import Checkpointer
     from dynin_jax.train.metrics import MetricsWriter
 
@@ -126,6 +127,8 @@ def run(cfg: config_lib.RLConfig | Mapping[str, Any], workdir: str, *, policy_ch
         ckpt.save(it, cparams, opt_state, ctl.controller_meta(
             ccfg, it, policy_checkpoint=os.path.abspath(checkpoint), composition=cfg.policy.composition,
             config=cfg.to_dict()))
+        if on_save is not None:
+            on_save(it, cparams)
 
     last: dict[str, Any] = {}
     try:

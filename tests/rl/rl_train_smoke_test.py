@@ -129,3 +129,36 @@ def test_train_cli_tiny(tmp_path):
     rows = [json.loads(x) for x in open(tmp_path / "metrics.jsonl")]
     assert len(rows) == 4 and os.path.isdir(tmp_path / "checkpoints" / "4")
     assert os.path.isdir(tmp_path / "policy" / "checkpoints" / "20")
+
+
+def test_a_trained_controller_round_trips_through_evaluate(tmp_path, capsys):
+    """The controller PPO saved, loaded by evaluate.py's --schedule controller --controller DIR path, decodes the
+    tokens the in-memory controller of the training run decodes; and evaluate.py runs an episode with it."""
+    from dynin_jax.eval import EvalConfig
+    from dynin_jax.eval.cli import main as evaluate_main
+    from dynin_jax.eval.policies import load_policy
+    ckpt = write_policy_checkpoint(str(tmp_path / "policy"))
+    work = str(tmp_path / "rl")
+    saved = {}
+    run(tiny_cfg(iterations=2, save_every=2), work, policy_checkpoint=ckpt,
+        on_save=lambda it, params: saved.setdefault(it, jax.tree.map(np.asarray, params)))
+    cdir = os.path.join(work, "checkpoints")
+    c = ctl.load_controller(cdir)
+    in_memory = Policy.load(ckpt, composition="action_only",
+                            controller=ctl.Controller(c.config, saved[2], greedy=True))
+    loaded = load_policy(EvalConfig(out=str(tmp_path / "e"), checkpoint=ckpt, composition="action_only",
+                                    schedule="controller", controller=cdir))
+    images = np.random.default_rng(0).integers(0, 255, (3, 32, 32, 3), dtype=np.uint8)
+    text = ["put the bowl on the plate", "open the drawer", "turn on the stove"]
+    key = jax.random.key(7)
+    a, b = in_memory.act(images, text, key=key), loaded.act(images, text, key=key)
+    np.testing.assert_array_equal(np.asarray(in_memory.last_output.action_tokens),
+                                  np.asarray(loaded.last_output.action_tokens))
+    np.testing.assert_array_equal(a, b)
+    assert in_memory.last_metrics["evals_per_chunk"] == loaded.last_metrics["evals_per_chunk"]
+    rc = evaluate_main(["--env", "mjx_libero", "--checkpoint", ckpt, "--composition", "action_only",
+                        "--schedule", "controller", "--controller", cdir, "--suites", "spatial", "--tasks", "0",
+                        "--episodes", "1", "--num-envs", "1", "--videos", "0", "--out", str(tmp_path / "eval")])
+    assert rc == 0
+    res = json.load(open(tmp_path / "eval" / "results.json"))
+    assert res["episodes"] == 1 and 1 <= res["latency"]["evals_per_chunk"]["mean"] <= 35
