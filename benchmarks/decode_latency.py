@@ -27,6 +27,7 @@ import math
 import os
 import sys
 import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -219,7 +220,7 @@ def heldout_po(policy, n: int, seed: int):
     from dynin_jax.data.synthetic import generate_dataset
     from dynin_jax.inference.layouts import DecodeLayout
     from dynin_jax.objectives import make_layout as spec_layout, serialize
-    d = policy.cfg.data
+    d = types.SimpleNamespace(**policy.meta["config"]["data"])  # the run's training data section
     if d.source != "synthetic":
         raise SystemExit(f"--agreement builds held-out data for data.source='synthetic' runs; got {d.source!r}")
     episodes = generate_dataset(seed, max(n // 4, 8), image_size=d.image_size, num_steps=d.episode_steps)

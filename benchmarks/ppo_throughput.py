@@ -61,7 +61,7 @@ def random_policy_checkpoint(directory: str, preset: str, image_size: int, patch
 
 def bench(args, checkpoint: str, num_envs: int) -> dict:
     from dynin_jax.rl import config as rl_config
-    from dynin_jax.rl import controller as ctl
+    from dynin_jax.inference import controller as ctl
     from dynin_jax.rl import ppo
     from dynin_jax.rl.rollout import collect_episodes
     from dynin_jax.rl.train import advantages, build_policy, controller_config, make_envs, policy_meta
@@ -75,7 +75,7 @@ def bench(args, checkpoint: str, num_envs: int) -> dict:
     ccfg = controller_config(cfg, policy_meta(checkpoint))
     cparams = ctl.init_params(ccfg, jax.random.key(0))
     policy = build_policy(cfg, checkpoint, ctl.Controller(ccfg, cparams, greedy=False, trace=True))
-    env = make_envs(cfg, int(policy.cfg.data.image_size))[args.task]
+    env = make_envs(cfg, int(policy.spec.image_size))[args.task]
     tx = ppo.make_optimizer(cfg.ppo)
     opt_state = tx.init(cparams)
     step = ppo.make_update_step(cfg.ppo, tx)
@@ -104,7 +104,7 @@ def bench(args, checkpoint: str, num_envs: int) -> dict:
     return {"bench": "ppo_throughput", "device": _device(), "num_envs": num_envs, "backend": args.backend,
             "impl": args.impl if args.backend == "mjx" else "",
             "preset": policy_meta(checkpoint)["config"]["model"]["preset"],
-            "image_size": int(policy.cfg.data.image_size), "composition": args.composition, "cache": args.cache,
+            "image_size": int(policy.spec.image_size), "composition": args.composition, "cache": args.cache,
             "chunks_per_episode": args.chunks, "timed_iterations": len(timed),
             "decisions_per_s": dec / max(r_s, 1e-9),
             "env_steps_per_s": sum(r["env_steps"] for r in timed) / max(r_s, 1e-9),

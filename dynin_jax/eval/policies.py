@@ -9,20 +9,19 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import inspect
 import time
 
 import numpy as np
 
 from dynin_jax.eval.config import EvalConfig
+from dynin_jax.inference import ACTION_PRESETS, DecodeSettings, ExecutionSettings, Policy, SpanSchedule
+from dynin_jax.inference.controller import load_controller
 
 
 def decode_settings(cfg: EvalConfig):
-    """--schedule/--block/--tau -> DecodeSettings (None when no flag is given: the policy's default)."""
-    from dynin_jax.inference.decode import DecodeSettings, SpanSchedule
-    from dynin_jax.inference import decode as decode_lib
+    """--decode or --schedule/--block/--tau -> DecodeSettings (None when no flag is given: the policy's default)."""
     if cfg.decode is not None:
-        action = decode_lib.ACTION_PRESETS[cfg.decode]
+        action = ACTION_PRESETS[cfg.decode]
         if cfg.tau is not None and action.kind == "threshold":
             action = dataclasses.replace(action, tau=cfg.tau)
         return DecodeSettings(action=action)
@@ -35,17 +34,9 @@ def decode_settings(cfg: EvalConfig):
         action = SpanSchedule("threshold", tau=0.9 if cfg.tau is None else cfg.tau,
                               block_len=7 if cfg.block is None else cfg.block)
     elif kind == "controller":
-        presets = getattr(decode_lib, "ACTION_PRESETS", {})
-        try:
-            if "controller" in presets:
-                action = presets["controller"]
-                if cfg.block is not None:
-                    action = dataclasses.replace(action, block_len=cfg.block)
-            else:
-                action = SpanSchedule("controller", block_len=cfg.block or 0)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"--schedule controller: this checkout has no controller decode schedule yet "
-                             f"(dynin_jax.inference.decode: {e})") from e
+        action = ACTION_PRESETS["controller"]
+        if cfg.block is not None:
+            action = dataclasses.replace(action, block_len=cfg.block)
     else:  # cosine: DecodeSettings rejects it for action spans with a message saying why
         action = SpanSchedule(kind, tau=0.9 if cfg.tau is None else cfg.tau, block_len=cfg.block or 0)
     try:
@@ -54,16 +45,8 @@ def decode_settings(cfg: EvalConfig):
         raise ValueError(f"--schedule {kind}: {e}") from e
 
 
-def _accepts(fn, name: str) -> bool:
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-
-
 def load_policy(cfg: EvalConfig):
     """Policy.load with the flags; every failure is a ValueError naming the flag (before any rollout)."""
-    from dynin_jax.inference.policy import ExecutionSettings, Policy
     kw = {}
     if cfg.composition is not None:
         kw["composition"] = cfg.composition
@@ -73,10 +56,10 @@ def load_policy(cfg: EvalConfig):
     if cfg.execute_steps is not None:
         kw["execution"] = ExecutionSettings(execute_steps=cfg.execute_steps)
     if cfg.controller:
-        if not (_accepts(Policy.load, "controller") or _accepts(Policy.__init__, "controller")):
-            raise ValueError("--controller: Policy.load(..., controller=CKPT) is not available in this checkout "
-                             "(the RL remasking controller is not merged yet)")
-        kw["controller"] = cfg.controller
+        try:
+            kw["controller"] = load_controller(cfg.controller)
+        except (ValueError, OSError) as e:
+            raise ValueError(f"--controller {cfg.controller}: {e}") from e
     try:
         return Policy.load(cfg.checkpoint, source=cfg.source, seed=cfg.seed, **kw)
     except ValueError as e:
@@ -112,7 +95,7 @@ def policy_execute_steps(policy, override: int | None) -> int:
 def policy_image_size(policy) -> int:
     size = getattr(policy, "image_size", None)
     if size is None:
-        size = policy.cfg.data.image_size
+        size = policy.spec.image_size
     return int(size)
 
 

@@ -5,15 +5,15 @@
     policy.last_metrics                                          # query ms, evals, TPF, effective TPS
 
 Everything the checkpoint was trained with comes from its meta item: model config, token space,
-action statistics and the training config (layout sizes, B_A, tokenizers). The vision tokenizer is
-looked up by the config's `data.vision_tokenizer` name in `VISION_TOKENIZERS` (register others with
-`register_vision_tokenizer`). Goal-guided compositions predict the goal once per episode from the
+action statistics, the proprio tokenizer and the policy spec (`objectives.policy_spec.PolicySpec`: layout sizes, B_A,
+chunk, tokenizers). The vision tokenizer is looked up by the spec's `vision_tokenizer` name in
+`VISION_TOKENIZERS` (register others with `register_vision_tokenizer`). Goal-guided compositions predict the goal once per episode from the
 first observation (eq. goal_prediction conditions on x^V_0) unless `goal_refresh='query'`;
 `reset(envs)` forgets it. `RecedingHorizon` executes `execute_steps` actions of each chunk before
 replanning.
 
-The learned remasking schedule (paper §4.3.3): `Policy.load(ckpt, controller="runs/rl/checkpoints")`
-loads a controller trained by `configs/rl_remask.py` (decode defaults to
+The learned remasking schedule (paper §4.3.3): `Policy.load(ckpt, controller=load_controller(DIR))` with a
+controller trained by `configs/rl_remask.py` (`inference.controller`; decode defaults to
 `DecodeSettings.preset('controller')`); greedy decisions at inference, evaluations per chunk in
 `last_metrics` as for the other schedules.
 """
@@ -36,10 +36,12 @@ from dynin_jax.inference.decode import (Backbone, DecodeSettings, fused_decode_p
 from dynin_jax.inference.layouts import instruction_span, metadata_span
 from dynin_jax.inference.metrics import chunk_metrics
 from dynin_jax.inference.rerank import RerankSettings
+from dynin_jax.objectives.policy_spec import PolicySpec
 from dynin_jax.objectives import rollout_metadata_text
 from dynin_jax.tokenizers.action import ActionStats, detokenize_with_stats
 from dynin_jax.tokenizers.sensor import SensorSpec, tokenize_sensor
 from dynin_jax.tokenizers.text import load_text_tokenizer
+from dynin_jax.tokenizers.vision import ColorGridTokenizer
 from dynin_jax.tokens import TokenSpace
 
 
@@ -49,21 +51,21 @@ class VisionTokenizer(Protocol):
     def encode(self, images: np.ndarray) -> np.ndarray: ...  # uint8[N, H, W, 3] -> int32[N, n] global ids
 
 
-def _color_grid(train_cfg, space: TokenSpace) -> VisionTokenizer:
-    from dynin_jax.tokenizers.vision import ColorGridTokenizer
-    return ColorGridTokenizer(space, patch=train_cfg.data.patch)
+def _color_grid(spec: PolicySpec, space: TokenSpace) -> VisionTokenizer:
+    return ColorGridTokenizer(space, patch=spec.patch)
 
 
-VISION_TOKENIZERS: dict[str, Callable[[Any, TokenSpace], VisionTokenizer]] = {"color_grid": _color_grid}
+VISION_TOKENIZERS: dict[str, Callable[[PolicySpec, TokenSpace], VisionTokenizer]] = {"color_grid": _color_grid}
 
 
-def register_vision_tokenizer(name: str, factory: Callable[[Any, TokenSpace], VisionTokenizer]) -> None:
-    """Make `data.vision_tokenizer=name` loadable: factory(train_config, space) -> tokenizer."""
+def register_vision_tokenizer(name: str, factory: Callable[[PolicySpec, TokenSpace], VisionTokenizer]) -> None:
+    """Make `data.vision_tokenizer=name` loadable: factory(policy spec, space) -> tokenizer."""
     VISION_TOKENIZERS[name] = factory
 
 
-def make_vision_tokenizer(name: str, train_cfg, space: TokenSpace) -> VisionTokenizer:
-    """A registered name, or a trained tokenizer checkpoint directory (`data.vision_tokenizer=PATH`)."""
+def make_vision_tokenizer(name: str, spec, space: TokenSpace) -> VisionTokenizer:
+    """A registered name, or a trained tokenizer checkpoint directory (`data.vision_tokenizer=PATH`).
+    spec: the PolicySpec (or a training config) the tokenizer was trained with."""
     if name not in VISION_TOKENIZERS and os.path.isdir(name):
         from dynin_jax.tokenizers.vision.checkpoint_io import CheckpointVisionTokenizer
         return CheckpointVisionTokenizer(name, space)
@@ -73,7 +75,7 @@ def make_vision_tokenizer(name: str, train_cfg, space: TokenSpace) -> VisionToke
         raise ValueError(f"data.vision_tokenizer={name!r} has no registered tokenizer (known: "
                          f"{sorted(VISION_TOKENIZERS)}){hint} and is not a tokenizer checkpoint directory; "
                          f"add one with register_vision_tokenizer")
-    return VISION_TOKENIZERS[name](train_cfg, space)
+    return VISION_TOKENIZERS[name](PolicySpec.of(spec), space)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +100,7 @@ class Policy:
     # [0, 1], 1 = open); an environment with another convention converts at its boundary.
     action_convention = "standard"
 
-    def __init__(self, params, graphdef, space: TokenSpace, train_cfg, action_stats: ActionStats, *,
+    def __init__(self, params, graphdef, space: TokenSpace, spec, action_stats: ActionStats, *,
                  composition: str = DEFAULT_COMPOSITION, decode: DecodeSettings | None = None,
                  rerank: RerankSettings | None = None, execution: ExecutionSettings | None = None,
                  seed: int = 0, backbone: Backbone | None = None,
@@ -114,11 +116,12 @@ class Policy:
             # Pallas cache kernel on a GPU and XLA's softmax elsewhere, whatever the full forward's kernel
             # (`decode.cached_step_attention`; cuDNN was slower for a few query rows over a long cache)
             backbone = model_backbone(graphdef, fused_projections=is_fused_params(params))
-        self.params, self.graphdef, self.space, self.cfg = params, graphdef, space, train_cfg
-        self.layout_cfg = train_cfg.layout
-        self.num_bins = int(train_cfg.tokens.num_bins)
-        self.horizon = int(train_cfg.data.action_horizon)
-        self.action_dim = int(train_cfg.data.action_dim)
+        spec = PolicySpec.of(spec)
+        self.params, self.graphdef, self.space, self.spec = params, graphdef, space, spec
+        self.layout_cfg = spec.layout
+        self.num_bins = int(spec.num_bins)
+        self.horizon = int(spec.action_horizon)
+        self.action_dim = int(spec.action_dim)
         self.stats = action_stats
         self.sensor_specs = dict(sensor_specs or {})
         wanted = [f"sensor{m}" for m in range(len(self.layout_cfg.sensor_lens))]
@@ -126,13 +129,13 @@ class Policy:
             raise ValueError(f"the layout has sensor windows {wanted} (layout.sensor_lens="
                              f"{list(self.layout_cfg.sensor_lens)}) but sensor tokenizers for {sorted(self.sensor_specs)}")
         if action_stats.dim != self.action_dim:
-            raise ValueError(f"action statistics have {action_stats.dim} channels, config data.action_dim="
+            raise ValueError(f"action statistics have {action_stats.dim} channels, the policy's action_dim="
                              f"{self.action_dim}")
         self.execution = execution or ExecutionSettings()
         if self.execution.execute_steps > self.horizon:
             raise ValueError(f"ExecutionSettings.execute_steps={self.execution.execute_steps} > action horizon "
                              f"{self.horizon}")
-        self.controller = controller = _resolve_controller(controller, decode, train_cfg)
+        self.controller = controller = _check_controller(controller, decode, self.layout_cfg)
         if controller is not None and decode is None:
             decode = DecodeSettings.preset("controller")
         self.composer = Composer(backbone, space,
@@ -140,14 +143,15 @@ class Policy:
                                  num_bins=self.num_bins, composition=composition, decode=decode, rerank=rerank,
                                  controller=None if controller is None else controller.schedule,
                                  controller_params=None if controller is None else controller.params)
-        self.vision = vision_tokenizer or make_vision_tokenizer(train_cfg.data.vision_tokenizer, train_cfg, space)
-        self.text = text_tokenizer or load_text_tokenizer(train_cfg.data.text_tokenizer, space)
+        self.vision = vision_tokenizer or make_vision_tokenizer(spec.vision_tokenizer, spec, space)
+        self.text = text_tokenizer or load_text_tokenizer(spec.text_tokenizer, space)
         self._key = jax.random.key(seed)
         self._calls = 0
         self._goals: np.ndarray | None = None
         self._has_goal: np.ndarray | None = None
         self.last_metrics: dict[str, float] = {}
         self.last_output = None
+        self.meta: dict = {}
 
     # ---- loading -------------------------------------------------------------------------------
     @classmethod
@@ -156,17 +160,16 @@ class Policy:
 
         source: which entry of the checkpoint's per-source action statistics to use (needed when it
         holds several). Other keyword arguments go to `Policy(...)` (composition, decode, rerank,
-        execution, seed, controller: a remasking-controller checkpoint directory or a
-        `dynin_jax.rl.controller.Controller`).
+        execution, seed, controller: an `inference.controller.Controller`, e.g. `load_controller(DIR)`).
+        The layout, chunk and tokenizers come from the checkpoint's policy spec (`PolicySpec.from_meta`).
         """
-        from dynin_jax.train import config as config_lib
         from dynin_jax.train.checkpoint import Checkpointer, resolve_weights_path
 
         directory, step = resolve_weights_path(checkpoint_dir)
         ckpt = Checkpointer(directory, keep=10**6)
         try:
             meta = ckpt.read_meta(step)
-            for field in ("model_config", "token_space", "action_stats", "config"):
+            for field in ("model_config", "token_space", "action_stats"):
                 if field not in meta:
                     raise ValueError(f"checkpoint {directory}/{step} meta has no {field!r} "
                                      f"(keys: {sorted(meta)})")
@@ -174,7 +177,7 @@ class Policy:
             if model_cfg.attention_impl == "cudnn" and jax.default_backend() != "gpu":
                 model_cfg = model_cfg.replace(attention_impl="xla")
             space = TokenSpace.from_dict(meta["token_space"])
-            train_cfg = config_lib.from_dict(meta["config"])
+            spec = PolicySpec.from_meta(meta)
             stats = _pick_stats(meta["action_stats"], source, f"{directory}/{step}")
             graphdef, abstract = model_lib.abstract_params(model_cfg)
             device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
@@ -183,12 +186,14 @@ class Policy:
         finally:
             ckpt.close()
         sensors = {k: SensorSpec.from_dict(v) for k, v in meta.get("sensor_specs", {}).items()}
-        return cls(params, graphdef, space, train_cfg, stats, sensor_specs=sensors, **kw)
+        policy = cls(params, graphdef, space, spec, stats, sensor_specs=sensors, **kw)
+        policy.meta = meta  # the checkpoint's whole meta item (step, training config, versions), for tools
+        return policy
 
     def set_controller_params(self, params) -> None:
         """New controller parameters (e.g. after a PPO update); the compiled decoders are reused."""
         if self.controller is None:
-            raise ValueError("this Policy has no remasking controller (Policy.load(..., controller=CKPT_DIR))")
+            raise ValueError("this Policy has no remasking controller (Policy.load(..., controller=load_controller(DIR)))")
         self.controller = dataclasses.replace(self.controller, params=params)
         self.composer.controller_params = params
 
@@ -202,12 +207,12 @@ class Policy:
         try:
             n = self.vision.num_tokens(h, w)
         except ValueError as e:
-            raise ValueError(f"images of size {h}x{w} do not fit the {self.cfg.data.vision_tokenizer} "
+            raise ValueError(f"images of size {h}x{w} do not fit the {self.spec.vision_tokenizer} "
                              f"tokenizer: {e}") from e
         if n != self.layout_cfg.image_tokens:
             raise ValueError(f"images of size {h}x{w} give {n} vision tokens, the checkpoint layout expects "
                              f"layout.image_tokens={self.layout_cfg.image_tokens} (trained on "
-                             f"data.image_size={self.cfg.data.image_size})")
+                             f"data.image_size={self.spec.image_size})")
         return np.asarray(self.vision.encode(images), np.int32)
 
     def encode_instructions(self, instructions, n: int) -> np.ndarray:
@@ -295,7 +300,7 @@ class Policy:
     def warmup(self, num_envs: int, instruction: str = "warm up") -> None:
         """Compile every program of the composition for `num_envs` environments (the first `act`
         otherwise pays for compilation in its metrics); goals predicted here are forgotten."""
-        s = int(self.cfg.data.image_size)
+        s = int(self.spec.image_size)
         proprio = None
         if self.sensor_specs:
             spec = self.sensor_specs["sensor0"]
@@ -345,23 +350,22 @@ class RecedingHorizon:
         return a
 
 
-def _resolve_controller(controller, decode: DecodeSettings | None, train_cfg):
-    """None | checkpoint path | Controller -> Controller (checked against the decode settings and layout)."""
+def _check_controller(controller, decode: DecodeSettings | None, layout):
+    """None or an `inference.controller.Controller`, checked against the decode settings and the layout."""
     if controller is None:
         if decode is not None and decode.action.kind == "controller":
-            raise ValueError("DecodeSettings.action.kind='controller' needs Policy.load(..., controller=CKPT_DIR)")
+            raise ValueError("DecodeSettings.action.kind='controller' needs Policy.load(..., controller=Controller) "
+                             "(inference.controller.load_controller(DIR) reads one PPO wrote)")
         return None
     if isinstance(controller, (str, os.PathLike)):
-        # rl builds on inference; imported here so that only controller users need it
-        from dynin_jax.rl.controller import load_controller
-        controller = load_controller(os.fspath(controller))
+        raise ValueError(f"Policy(controller={os.fspath(controller)!r}): pass the Controller itself, "
+                         "e.g. controller=inference.controller.load_controller(DIR)")
     if decode is not None and decode.action.kind != "controller":
         raise ValueError(f"Policy(controller=...) needs DecodeSettings.action.kind='controller', got "
                          f"{decode.action.kind!r} (use DecodeSettings.preset('controller'))")
-    action_len = int(train_cfg.layout.action_len)
-    if controller.config.action_len != action_len:
+    if controller.config.action_len != int(layout.action_len):
         raise ValueError(f"controller was trained for action_len={controller.config.action_len}, the policy "
-                         f"layout has layout.action_len={action_len}")
+                         f"layout has layout.action_len={layout.action_len}")
     return controller
 
 

@@ -69,7 +69,7 @@ def apply_overrides(cfg: dict, overrides: Sequence[str]) -> dict:
 # ---- vision tokenizer adapters ---------------------------------------------------------------------
 def image_decoder(policy):
     """tokens int[N, n] -> uint8[N, S, S, 3] with the policy's vision tokenizer."""
-    s = int(policy.cfg.data.image_size)
+    s = int(policy.spec.image_size)
     return lambda tokens: policy.vision.decode(tokens, s, s)
 
 
@@ -532,7 +532,7 @@ class Recipe:
         tau = s.get("tau", e.get("tau"))
         if tau is not None and decode.action.kind == "threshold":
             decode = decode.replace(action=dataclasses.replace(decode.action, tau=float(tau)))
-        return Policy(p.params, p.graphdef, p.space, p.cfg, p.stats, composition=s["composition"], decode=decode,
+        return Policy(p.params, p.graphdef, p.space, p.spec, p.stats, composition=s["composition"], decode=decode,
                       execution=ExecutionSettings(execute_steps=int(e["execute_steps"])), seed=0,
                       vision_tokenizer=p.vision, text_tokenizer=p.text, sensor_specs=p.sensor_specs)
 

@@ -148,7 +148,7 @@ def image_metrics(policy, samples: list[Sample], decode_images, *, batch: int, s
 
 def offline_metrics(policy, heldout_paths: list[str], decode_images, cfg: dict) -> dict:
     t0 = time.time()
-    size = int(policy.cfg.data.image_size)
+    size = int(policy.spec.image_size)
     samples = heldout_samples(heldout_paths, per_episode=int(cfg["samples_per_episode"]), horizon=policy.horizon,
                               size=size)
     out = {"action": action_metrics(policy, samples, compositions=list(cfg["compositions"]),

@@ -25,7 +25,7 @@ from dynin_jax.envs.mjx_libero.scene import CAMERAS
 from dynin_jax.envs.mjx_libero.tasks import get_task
 from dynin_jax.inference.compose import COMPOSITIONS
 from dynin_jax.inference.decode import CACHE_MODES
-from dynin_jax.rl.controller import TRACE_DTYPES
+from dynin_jax.inference.controller import TRACE_DTYPES
 from dynin_jax.rl.ppo import PPOConfig
 from dynin_jax.rl.rollout import RewardConfig
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dynin_jax.rl import controller as ctl
+from dynin_jax.inference import controller as ctl
 
 _global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
 

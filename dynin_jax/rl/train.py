@@ -24,7 +24,7 @@ import numpy as np
 from dynin_jax.inference.decode import DecodeSettings, SpanSchedule
 from dynin_jax.inference.policy import ExecutionSettings, Policy
 from dynin_jax.rl import config as config_lib
-from dynin_jax.rl import controller as ctl
+from dynin_jax.inference import controller as ctl
 from dynin_jax.rl import ppo
 from dynin_jax.rl.rollout import collect_episodes
 
@@ -114,7 +114,7 @@ def run(cfg: config_lib.RLConfig | Mapping[str, Any], workdir: str, *, policy_ch
         cparams, opt_state, _ = ckpt.restore(start, abstract, jax.eval_shape(tx.init, abstract))
         log.info("resumed controller training from %s/checkpoints/%d", workdir, start)
     policy = build_policy(cfg, checkpoint, ctl.Controller(ccfg, cparams, greedy=False, trace=True))
-    envs = dict(envs) if envs is not None else make_envs(cfg, int(policy.cfg.data.image_size))
+    envs = dict(envs) if envs is not None else make_envs(cfg, int(policy.spec.image_size))
     update_step = ppo.make_update_step(cfg.ppo, tx)
     writer = MetricsWriter(workdir, tensorboard=cfg.run.tensorboard)
     base_key = jax.random.key(cfg.run.seed + 1)

@@ -20,6 +20,7 @@ import numpy as np
 
 from dynin_jax import model as model_lib
 from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, mixture_loss
+from dynin_jax.objectives.policy_spec import PolicySpec
 from dynin_jax.train import sharding as sh
 from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, policy_meta, resolve_weights_path
 from dynin_jax.train import config as config_lib
@@ -150,9 +151,9 @@ class Trainer:
                                   f"differs from this run's {self.cfg.to_dict()['model']}")
 
     def meta(self, state: TrainState) -> dict:
-        return policy_meta(self.cfg, self.feed.action_stats, sensor_specs=getattr(self.feed, "sensor_specs", {}),
-                           step=state.step,
-                           micro_step=state.step * self.cfg.optim.accum_steps)
+        meta = policy_meta(self.cfg, self.feed.action_stats, sensor_specs=getattr(self.feed, "sensor_specs", {}),
+                           step=state.step, micro_step=state.step * self.cfg.optim.accum_steps)
+        return {**meta, "policy_spec": PolicySpec.of(self.cfg).to_dict()}  # what Policy.load reads
 
     def save(self, state: TrainState) -> None:
         self.ckpt.save(state.step, state.params, state.opt_state, self.meta(state))

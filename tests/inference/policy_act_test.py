@@ -80,7 +80,7 @@ def test_policy_decodes_with_fused_weights_and_acts_as_the_training_layout(polic
     text = ["reach the red square", "go to the blue block and grasp it"]
     np.testing.assert_array_equal(policy.act(images(2), text), plain.act(images(2), text))
     # a Policy built from another's (fused) params uses them as they are
-    again = Policy(policy.params, policy.graphdef, policy.space, policy.cfg, policy.stats, composition="action_only",
+    again = Policy(policy.params, policy.graphdef, policy.space, policy.spec, policy.stats, composition="action_only",
                    decode=DecodeSettings.preset("bl35"))
     assert again.params is policy.params
 

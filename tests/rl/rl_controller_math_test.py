@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dynin_jax.rl import controller as ctl
+from dynin_jax.inference import controller as ctl
 
 RNG = np.random.default_rng(0)
 T = 5

@@ -1,6 +1,7 @@
 """The controller as decode schedule 'controller': commit-everything reproduces one-step decoding,
 traces agree with the evaluations, parameters are runtime arguments, no gradient reaches the frozen
-backbone, and Policy.load(..., controller=CKPT) decodes greedily with evals per chunk in last_metrics."""
+backbone, and Policy.load(..., controller=load_controller(CKPT)) decodes greedily with evals per chunk in
+last_metrics."""
 
 import numpy as np
 import jax
@@ -13,7 +14,7 @@ from dynin_jax.inference import single_layout
 from dynin_jax.inference.layouts import instruction_span
 from dynin_jax.inference.policy import Policy
 from dynin_jax.objectives import LayoutConfig
-from dynin_jax.rl import controller as ctl
+from dynin_jax.inference import controller as ctl
 from dynin_jax.rl import ppo
 from dynin_jax.tokens import Modality, TokenSpace
 from dynin_jax.train.checkpoint import CheckpointError
@@ -161,7 +162,8 @@ def test_policy_load_with_controller_checkpoint(tmp_path, tiny_model):
     cdir = write_controller_checkpoint(str(tmp_path / "ctrl"), cfg, commit_all_params(cfg))
     images = RNG.integers(0, 255, (2, 32, 32, 3)).astype(np.uint8)
     text = "pick up the black bowl between the plate and the ramekin and place it on the plate"
-    p = Policy.load(ckpt, composition="action_only", decode=DecodeSettings.preset("controller"), controller=cdir)
+    p = Policy.load(ckpt, composition="action_only", decode=DecodeSettings.preset("controller"),
+                    controller=ctl.load_controller(cdir))
     a = p.act(images, text, key=jax.random.key(0))
     assert p.last_metrics["evals_per_chunk"] == 1.0 and p.last_metrics["tpf"] == 35.0
     ref = Policy.load(ckpt, composition="action_only", decode=ONE_STEP.replace(cache="prefix"))
@@ -171,16 +173,19 @@ def test_policy_load_with_controller_checkpoint(tmp_path, tiny_model):
     p.act(images, text, key=jax.random.key(0))
     assert 1.0 < p.last_metrics["evals_per_chunk"] <= 35
     # decode defaults to the controller schedule when a controller is given
-    p2 = Policy.load(ckpt, composition="action_only", controller=cdir)
+    p2 = Policy.load(ckpt, composition="action_only", controller=ctl.load_controller(cdir))
     assert p2.composer.settings.action.kind == "controller"
     with pytest.raises(ValueError, match="needs Policy.load"):
         Policy.load(ckpt, composition="action_only", decode=DecodeSettings.preset("controller"))
     with pytest.raises(ValueError, match="needs DecodeSettings.action.kind='controller'"):
-        Policy.load(ckpt, composition="action_only", decode=DecodeSettings.preset("bl7"), controller=cdir)
+        Policy.load(ckpt, composition="action_only", decode=DecodeSettings.preset("bl7"),
+                    controller=ctl.load_controller(cdir))
+    with pytest.raises(ValueError, match="pass the Controller itself"):  # the policy loads no checkpoints itself
+        Policy.load(ckpt, composition="action_only", controller=cdir)
     with pytest.raises(CheckpointError, match="not a remasking-controller checkpoint"):
         ctl.load_controller(ckpt)
     bad = write_controller_checkpoint(str(tmp_path / "bad"), ctl.ControllerConfig(hidden_dim=7, action_len=35),
                                       ctl.init_params(ctl.ControllerConfig(hidden_dim=7, action_len=35),
                                                       jax.random.key(0)))
     with pytest.raises(ValueError, match="hidden_dim"):
-        Policy.load(ckpt, composition="action_only", controller=bad).act(images, text)
+        Policy.load(ckpt, composition="action_only", controller=ctl.load_controller(bad)).act(images, text)

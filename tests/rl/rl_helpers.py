@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from dynin_jax import model as model_lib
 from dynin_jax.data.samples import compute_action_stats
 from dynin_jax.data.synthetic import generate_dataset
-from dynin_jax.rl import controller as ctl
+from dynin_jax.inference import controller as ctl
 from dynin_jax.train import config as config_lib
 from dynin_jax.train.checkpoint import Checkpointer, save_weights
 

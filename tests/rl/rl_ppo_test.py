@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dynin_jax.rl import controller as ctl
+from dynin_jax.inference import controller as ctl
 from dynin_jax.rl import ppo
 from dynin_jax.rl.rollout import Transitions
 from dynin_jax.rl.train import advantages

@@ -1,5 +1,5 @@
 """The PPO run end to end on a tiny random-weight policy and one 32 px env: metrics rows, Orbax
-checkpoints that Policy.load(..., controller=) reads, resume; the train.py CLI run is marked slow."""
+checkpoints that Policy.load(..., controller=load_controller(DIR)) reads, resume; the train.py CLI run is marked slow."""
 
 import json
 import os
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dynin_jax.inference.policy import Policy
-from dynin_jax.rl import controller as ctl
+from dynin_jax.inference import controller as ctl
 from dynin_jax.rl import config as rl_config
 from dynin_jax.rl.rollout import RewardConfig, collect_episodes
 from dynin_jax.rl.train import build_policy, controller_config, policy_meta, run
@@ -44,7 +44,7 @@ def test_run_writes_metrics_checkpoints_and_resumes(tmp_path):
     assert sorted(os.listdir(os.path.join(work, "checkpoints"))) == ["1", "2"]
     c = ctl.load_controller(os.path.join(work, "checkpoints"))
     assert c.meta["step"] == 2 and c.config.hidden_dim == 128 and c.greedy
-    p = Policy.load(ckpt, composition="action_only", controller=os.path.join(work, "checkpoints"))
+    p = Policy.load(ckpt, composition="action_only", controller=ctl.load_controller(os.path.join(work, "checkpoints")))
     p.act(np.zeros((1, 32, 32, 3), np.uint8), "put the bowl on the plate")
     assert 1 <= p.last_metrics["evals_per_chunk"] <= 35
     # resume: one more iteration from checkpoint 2

@@ -28,7 +28,9 @@ Params are a plain dict of arrays (Orbax saves it as is):
 likeliest to be remasked, the ordering of the confidence-based schedules.
 
     ctrl = Controller(ControllerConfig(hidden_dim=128, action_len=35), init_params(cfg, key))
-    policy = Policy.load(ckpt, controller=ctrl)             # or controller="runs/rl/checkpoints"
+    policy = Policy.load(ckpt, controller=ctrl)             # or controller=load_controller("runs/rl/checkpoints")
+
+It is trained by PPO in `dynin_jax.rl` (which imports it); inference needs only this module.
 """
 
 from __future__ import annotations
@@ -256,6 +258,7 @@ def abstract_params(cfg: ControllerConfig):
 def load_controller(path: str, *, greedy: bool = True) -> Controller:
     """Restore a controller checkpoint: a `checkpoints` directory (latest step) or one step directory
     written by `dynin_jax.rl.train` (Orbax items params / opt_state / meta)."""
+    # train/checkpoint moves to io/ (issue 33); until then inference reaches it here, where only loaders need it
     from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
 
     directory, step = resolve_weights_path(os.fspath(path))
