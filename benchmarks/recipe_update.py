@@ -32,7 +32,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import emit, forward_flops  # noqa: E402
-from dynin_jax.data.sample_bank import SampleBank  # noqa: E402
+from dynin_jax.train.sample_bank import SampleBank  # noqa: E402
 from dynin_jax.data.samples import ExampleSampler, TokenizedEpisode, proprio_spec  # noqa: E402
 from dynin_jax.objectives import Objective, target_vocab_range  # noqa: E402
 from dynin_jax.recipes.libero import load_config  # noqa: E402

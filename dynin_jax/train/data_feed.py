@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import jax
 import numpy as np
 
-from dynin_jax.data.sample_bank import SampleBank
+from dynin_jax.train.sample_bank import SampleBank
 from dynin_jax.data.samples import ExampleSampler, compute_action_stats, proprio_spec, tokenize_episode
 from dynin_jax.data.shard_episodes import load_tokenized_episodes
 from dynin_jax.data.synthetic import generate_dataset

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from dynin_jax.data.sample_bank import SampleBank
+from dynin_jax.train.sample_bank import SampleBank
 from dynin_jax.objectives import LayoutSpec, Objective
 from dynin_jax.train import sharding as sh
 from dynin_jax.train.step import all_processes_agree

@@ -1,4 +1,4 @@
-"""SampleBank: every example serialized once; each row equals `objectives.serialize` of the same example, and
+"""SampleBank (train/sample_bank.py): every example serialized once; each row equals `objectives.serialize` of the same example, and
 `rows(rng)` names the examples `ExampleSampler.sample` draws with the same generator. Also the shard loader
 behind data.feed='device': its episodes give the Grain pipeline's samples."""
 
@@ -9,7 +9,7 @@ import pytest
 
 from dynin_jax.data.pipeline import build_pipeline
 from dynin_jax.data.rotation import SampleRef
-from dynin_jax.data.sample_bank import SampleBank
+from dynin_jax.train.sample_bank import SampleBank
 from dynin_jax.data.samples import ExampleSampler, compute_action_stats, proprio_spec, tokenize_episode
 from dynin_jax.data.shard_episodes import load_tokenized_episodes
 from dynin_jax.data.synthetic import generate_dataset
