@@ -66,7 +66,7 @@ def get_config(arg: str = ""):
     c.name = "libero_small" + ("_tiny" if tiny else "")
     c.suites = args.get("suites", "all")  # "all" | "spatial+object" | ... (tasks.SUITE_ALIASES names)
 
-    # ---- collect: scripted experts -> MCAP shards (envs/mjx_libero/collect.py, demo_writer.py) ----
+    # ---- collect: scripted experts -> MCAP shards (envs/mjx_libero/collect.py, data/demo_shards.py) ----
     # init='random': demos from fresh layouts (seeds disjoint from the stored states the evaluation starts from)
     c.collect = dict(episodes_per_task=50, heldout_per_task=5, tasks="", num_envs=10, image_size=128,
                      backend="c", impl="jax", renderer="auto", only_success=True, workers=0, source="mjx_libero",

@@ -17,8 +17,9 @@ from dynin_jax.config_variants import (ConfigError, check_range, check_type, loa
 from dynin_jax.convert import to_torch
 from dynin_jax.data.samples import compute_action_stats
 from dynin_jax.data.synthetic import generate_dataset
-from dynin_jax.envs.mjx_libero import collect, experts, init_states, visualize
+from dynin_jax.envs.mjx_libero import experts, init_states, visualize
 from dynin_jax.eval import cli as eval_cli
+from dynin_jax.recipes import collect_demos as collect
 from dynin_jax.recipes import libero
 from dynin_jax.recipes.checks import PipelineSection, check_recipe_config
 from dynin_jax.rl import config as rl_config
@@ -268,19 +269,19 @@ def test_evaluate_names_the_source_flag(tmp_path, capsys, two_source_checkpoint,
 
 # ---- the other CLIs --------------------------------------------------------------------------------------
 @pytest.mark.parametrize("fn, prog, argv, fragments", [
-    (collect.main, "python -m dynin_jax.envs.mjx_libero.collect", ["--suite", "spatail"],
+    (collect.main, "python -m dynin_jax.recipes.collect_demos", ["--suite", "spatail"],
      ["--suite: unknown suite 'spatail'", "did you mean 'spatial'"]),
-    (collect.main, "python -m dynin_jax.envs.mjx_libero.collect", ["--suite", "spatial", "--tasks", "0,11"],
+    (collect.main, "python -m dynin_jax.recipes.collect_demos", ["--suite", "spatial", "--tasks", "0,11"],
      ["--tasks: '11' is not a task index of libero_spatial (0..9)"]),
-    (collect.main, "python -m dynin_jax.envs.mjx_libero.collect", ["--suite", "spatial", "--tasks", "a"],
+    (collect.main, "python -m dynin_jax.recipes.collect_demos", ["--suite", "spatial", "--tasks", "a"],
      ["--tasks: 'a' is not a task index"]),
-    (collect.main, "python -m dynin_jax.envs.mjx_libero.collect", ["--suite", "spatial", "--image-size", "5000"],
+    (collect.main, "python -m dynin_jax.recipes.collect_demos", ["--suite", "spatial", "--image-size", "5000"],
      ["--image-size: image_size 5000x5000 is outside"]),
-    (collect.main, "python -m dynin_jax.envs.mjx_libero.collect", ["--suite", "spatial", "--impl", "warp"],
+    (collect.main, "python -m dynin_jax.recipes.collect_demos", ["--suite", "spatial", "--impl", "warp"],
      ["--impl warp is an MJX implementation"]),
-    (collect.main, "python -m dynin_jax.envs.mjx_libero.collect", ["--suite", "spatial", "--episodes", "0"],
+    (collect.main, "python -m dynin_jax.recipes.collect_demos", ["--suite", "spatial", "--episodes", "0"],
      ["--episodes must be in 1..50"]),
-    (collect.main, "python -m dynin_jax.envs.mjx_libero.collect",
+    (collect.main, "python -m dynin_jax.recipes.collect_demos",
      ["--suite", "spatial", "--init", "random", "--episodes", "1001"],
      ["--episodes must be in 1..1000 with --init random"]),
     (experts.main, "python -m dynin_jax.envs.mjx_libero.experts", ["--suite", "gaol"], ["did you mean 'goal'"]),

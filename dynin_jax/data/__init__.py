@@ -3,6 +3,7 @@
     rlds.py, tfrecord.py, example_proto.py   RLDS / TFRecord / tf.train.Example without TensorFlow
     transforms.py (+ data/oxe_registry.json) per-source standardization to the 7-D EE interface
     mcap_shards.py, convert.py, stats.py     MCAP episode shards, the converter CLI, q01/q99 statistics
+    demo_shards.py                           expert demos (mjx_libero Demo records) <-> MCAP shards
     shard_format/_writer/_reader/_verify.py  the shard format's checksums, writer, thread-safe reader, verify
     cli.py                                   one-line `prog: error: ...` exits of the data CLIs
     rotation.py                              balanced distributed rotation (SPEC §6)

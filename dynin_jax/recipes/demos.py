@@ -1,4 +1,4 @@
-"""Expert demos of the recipe: collection per task (envs/mjx_libero collect.py + demo_writer.py), the
+"""Expert demos of the recipe: collection per task (envs/mjx_libero/collect.py + data/demo_shards.py), the
 training source directory the shard pipeline reads, and frames for the tokenizer and offline metrics.
 
 Layout under the recipe workdir:
@@ -93,7 +93,7 @@ class TaskJob:
 def collect_one(job: TaskJob) -> dict:
     """Simulate one task's `episodes` expert demos; write its train / held-out (the last `heldout`) shards."""
     from dynin_jax.envs.mjx_libero.collect import collect_task
-    from dynin_jax.envs.mjx_libero.demo_writer import DemoWriter
+    from dynin_jax.data.demo_shards import DemoWriter
 
     t0 = time.time()
     first_heldout = job.episodes - job.heldout

@@ -6,8 +6,12 @@ import os
 import numpy as np
 import pytest
 
-from dynin_jax.envs.mjx_libero import collect, demo_writer, render
-from dynin_jax.envs.mjx_libero.demo_writer import Demo, DemoWriter, read_demos
+from dynin_jax.data import demo_shards as demo_writer
+from dynin_jax.data.demo_shards import DemoWriter
+from dynin_jax.envs.mjx_libero import render
+from dynin_jax.envs.mjx_libero.collect import Demo
+from dynin_jax.recipes import collect_demos as collect
+from dynin_jax.recipes.collect_demos import read_demos
 
 
 def _fake_demo(t=5, size=16, init_id=3, seed=0):
@@ -22,8 +26,6 @@ def _fake_demo(t=5, size=16, init_id=3, seed=0):
 
 @pytest.mark.parametrize("fmt", ["mcap", "npz"])
 def test_round_trip(tmp_path, fmt):
-    if fmt == "mcap" and not demo_writer._have_shards():
-        pytest.skip("data package without mcap_shards")
     demos = [_fake_demo(init_id=i, seed=i) for i in range(2)]
     with DemoWriter(str(tmp_path), "libero_spatial", format=fmt) as w:
         for d in demos:
@@ -39,8 +41,6 @@ def test_round_trip(tmp_path, fmt):
 
 
 def test_shard_is_a_valid_pipeline_shard(tmp_path):
-    if not demo_writer._have_shards():
-        pytest.skip("data package without mcap_shards")
     from dynin_jax.data import mcap_shards
     d = _fake_demo()
     with DemoWriter(str(tmp_path), "libero_spatial") as w:

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from dynin_jax.envs import mjx_libero
-from dynin_jax.envs.mjx_libero import collect, experts, render
-from dynin_jax.envs.mjx_libero.demo_writer import read_demos
+from dynin_jax.envs.mjx_libero import experts, render
+from dynin_jax.recipes import collect_demos as collect
+from dynin_jax.recipes.collect_demos import read_demos
 
 
 def _run(name, ids):

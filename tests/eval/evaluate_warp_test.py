@@ -39,7 +39,7 @@ def test_expert_evaluation_on_mjx_warp_with_batch_renderer(tmp_path):
 @pytest.mark.skipif(not _warp(), reason="impl='warp' needs warp-lang (pip install 'mujoco-mjx[warp]')")
 def test_threaded_warp_demo_collection_matches_serial(tmp_path):
     """collect_many runs MJX tasks in threads (sim=warp recipe): the shards hold the same demos as a serial run."""
-    from dynin_jax.envs.mjx_libero.demo_writer import read_demos
+    from dynin_jax.recipes.collect_demos import read_demos
     from dynin_jax.recipes.demos import TaskJob, collect_many
     from dynin_jax.envs.mjx_libero import tasks as tasks_lib
 
@@ -88,7 +88,7 @@ def test_c_physics_in_process_workers_with_the_warp_renderer(tmp_path):
 @pytest.mark.skipif(not _warp(), reason="renderer='warp' needs warp-lang (pip install 'mujoco-mjx[warp]')")
 def test_hybrid_demo_collection_in_processes_matches_serial(tmp_path):
     from dynin_jax.envs.mjx_libero import tasks as tasks_lib
-    from dynin_jax.envs.mjx_libero.demo_writer import read_demos
+    from dynin_jax.recipes.collect_demos import read_demos
     from dynin_jax.recipes.demos import TaskJob, collect_many
 
     def jobs(root):

@@ -148,7 +148,7 @@ def test_unknown_stage_is_an_error(tmp_path):
 # ---- collect for real, with a fake expert --------------------------------------------------------
 def _fake_collect_task(task_name, episodes, *, num_envs, image_size, backend="c", impl="jax", only_success=False,
                        progress=None, renderer="auto", init="fixed"):
-    from dynin_jax.envs.mjx_libero.demo_writer import Demo
+    from dynin_jax.envs.mjx_libero.collect import Demo
     suite, name = task_name.split("/")
     rng = np.random.default_rng(len(name))
     for i in range(episodes):

@@ -1,26 +1,65 @@
-"""Collect scripted-expert demos for a suite (both cameras, 7-D actions, proprio, instruction, success).
+"""Scripted-expert demos of one task as `Demo` records (both cameras, 7-D actions, proprio, instruction, success).
 
-    python -m dynin_jax.envs.mjx_libero.collect --suite libero_spatial --episodes 50 --out DIR
-
-Episode i of a task starts from the task's stored initial state i (LIBERO's protocol; `--init random`: from a
-fresh layout whose seed no stored state used, `init_states.demo_seed`), ends at the first
-step whose goal holds (LIBERO's demos stop there) or at the suite's step limit. Writes one MCAP shard
-per task under DIR/<suite>/ (see demo_writer.py) and DIR/<suite>/summary.json (success per task).
+Episode i of a task starts from the task's stored initial state i (LIBERO's protocol; init='random': from a
+fresh layout whose seed no stored state used, `init_states.demo_seed`), ends at the first step whose goal
+holds (LIBERO's demos stop there) or at the suite's step limit. Writing them to disk is the data side's job
+(`dynin_jax.data.demo_shards`; CLI: `python -m dynin_jax.recipes.collect_demos`).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import sys
-import time
+import dataclasses
 
 import numpy as np
 
-from .init_states import MAX_DEMOS_PER_TASK
-from .render import RENDERERS, check_size
+from .controller import env_actions_from_standard, standard_from_env_actions
 from .tasks import canonical_suite, suite_tasks
+
+
+@dataclasses.dataclass
+class Demo:
+    """agentview, wrist: uint8[T+1, H, W, 3]; actions: float32[T, 7] (LIBERO: gripper +1 closes);
+    state: float32[T+1, 8] (eef pos, eef axis-angle, 2 finger joints); joint_pos: float32[T+1, 7].
+    init_id: the stored initial state it started from (-1: a fresh layout); index: the demo's number within
+    its task; seed: the layout's seed under init='random' (init_states.demo_seed; -1 for stored states)."""
+    suite: str
+    task: str
+    instruction: str
+    init_id: int
+    success: bool
+    agentview: np.ndarray
+    wrist: np.ndarray
+    actions: np.ndarray
+    state: np.ndarray
+    joint_pos: np.ndarray
+    index: int = -1
+    seed: int = -1
+
+    def __post_init__(self):
+        t = self.actions.shape[0]
+        for name in ("agentview", "wrist", "state", "joint_pos"):
+            v = getattr(self, name)
+            if v.shape[0] != t + 1:
+                raise ValueError(f"Demo.{name} has {v.shape[0]} rows for {t} actions; expected T+1 = {t + 1}")
+        if self.actions.ndim != 2 or self.actions.shape[1] != 7:
+            raise ValueError(f"Demo.actions must be float32[T, 7], got {self.actions.shape}")
+
+    @property
+    def source(self) -> str:
+        return f"mjx_{self.suite}"
+
+    def standard_actions(self) -> np.ndarray:
+        """float32[T+1, 7]: LIBERO deltas unchanged, gripper mapped to [0, 1] (1 = open); a final no-op."""
+        a = standard_from_env_actions(self.actions)
+        last = np.zeros((1, 7), np.float32)
+        last[0, 6] = a[-1, 6] if len(a) else 1.0
+        return np.concatenate([a, last], 0)
+
+    @classmethod
+    def from_standard_actions(cls, standard: np.ndarray, **fields) -> Demo:
+        """The inverse of `standard_actions`: a Demo from common-interface actions float[T+1, 7] (the final no-op
+        row dropped) and the other fields."""
+        return cls(actions=env_actions_from_standard(standard[:-1]), **fields)
 
 
 def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: int, backend: str = "c",
@@ -32,7 +71,6 @@ def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: in
     batch renderer (GPU machines without OpenGL)."""
     import jax
 
-    from .demo_writer import Demo
     from .env import make
     from .experts import Expert
     from .init_states import demo_seed
@@ -97,71 +135,3 @@ def select_tasks(suite: str, spec: str) -> tuple[str, list]:
     if bad:
         raise ValueError(f"--tasks: {bad[0]!r} is not a task index of {suite} (0..{len(tasks) - 1})")
     return suite, [tasks[int(p)] for p in parts] if parts else tasks
-
-
-def main(argv=None) -> int:
-    from tqdm import tqdm
-
-    from .demo_writer import DemoWriter
-    ap = argparse.ArgumentParser(prog="python -m dynin_jax.envs.mjx_libero.collect", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--suite", required=True,
-                    help="libero_spatial | libero_object | libero_goal | libero_10 (or spatial/object/goal/long)")
-    ap.add_argument("--episodes", type=int, default=50, help="episodes per task (init states 0..N-1, at most 50)")
-    ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--tasks", default="", help="comma-separated task indices (default: all 10)")
-    ap.add_argument("--num-envs", type=int, default=10, help="episodes simulated together")
-    ap.add_argument("--image-size", type=int, default=128, help="128 or 256 (square)")
-    ap.add_argument("--backend", default="c", choices=("c", "mjx"))
-    ap.add_argument("--impl", default="jax", choices=("jax", "warp"),
-                    help="MJX implementation with --backend mjx (warp: MJX-Warp physics and batch renderer)")
-    ap.add_argument("--renderer", default="auto", choices=RENDERERS,
-                    help="warp with --backend c: C physics posed into the MJX-Warp renderer (GPU without OpenGL)")
-    ap.add_argument("--only-success", action="store_true", help="drop failed episodes")
-    ap.add_argument("--init", default="fixed", choices=("fixed", "random"),
-                    help="fixed: demo i from stored state i (LIBERO); random: fresh layouts from seeds no stored "
-                         "state used (init_states.demo_seed), so evaluation on the stored states is on unseen ones")
-    ap.add_argument("--format", default=None, choices=(None, "mcap", "npz"))
-    args = ap.parse_args(argv)
-    try:  # every flag, before the output directory is made
-        most = 50 if args.init == "fixed" else MAX_DEMOS_PER_TASK
-        if not 1 <= args.episodes <= most:
-            raise ValueError(f"--episodes must be in 1..{most} with --init {args.init} (50 stored initial states per "
-                             f"task; --init random takes more), got {args.episodes}")
-        if args.num_envs < 1:
-            raise ValueError(f"--num-envs must be >= 1, got {args.num_envs}")
-        args.suite, tasks = select_tasks(args.suite, args.tasks)
-        try:
-            check_size(args.image_size)
-        except ValueError as e:
-            raise ValueError(f"--image-size: {e}") from None
-        if args.impl == "warp" and args.backend != "mjx":
-            raise ValueError("--impl warp is an MJX implementation: use it with --backend mjx")
-        if args.renderer == "cpu" and args.impl == "warp":
-            raise ValueError("--impl warp renders with the MJX-Warp renderer; --renderer cpu needs --impl jax")
-    except ValueError as e:
-        ap.error(str(e))
-    summary = {}
-    t0 = time.time()
-    with DemoWriter(args.out, args.suite, format=args.format) as writer, \
-            tqdm(total=args.episodes * len(tasks), unit="ep", desc=args.suite, file=sys.stderr) as bar:
-        for task in tasks:
-            ok = n = 0
-            for demo in collect_task(task.full_name, args.episodes, num_envs=args.num_envs,
-                                     image_size=args.image_size, backend=args.backend, impl=args.impl,
-                                     only_success=args.only_success, progress=bar, renderer=args.renderer,
-                                     init=args.init):
-                writer.add(demo)
-                ok += demo.success
-                n += 1
-            summary[task.name] = {"index": task.index, "episodes": n, "success": ok}
-            bar.set_postfix_str(f"task {task.index}: {ok}/{n}")
-    summary_path = os.path.join(args.out, args.suite, "summary.json")
-    with open(summary_path, "w") as f:
-        json.dump({"suite": args.suite, "seconds": round(time.time() - t0, 1), "tasks": summary}, f, indent=1)
-    print(json.dumps({"suite": args.suite, "paths": writer.paths, "summary": summary_path}))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -8,7 +8,7 @@ built-in ones from `data` settings; pass your own (e.g. simulator renders) to
   scenes  generated tabletop scenes (scenes.py), rendered on the accelerator
   reach   frames of dynin_jax.data.synthetic reach episodes (the tiny main config's images)
   frames  simulator renders: both cameras of mjx_libero demo shards (a directory of .mcap/.npz
-          files as written by `envs.mjx_libero.collect`, one file, or an .npz with `images`
+          files as written by `recipes.collect_demos`, one file, or an .npz with `images`
           uint8[N, H, W, 3] and optional `episode` int[N]); every `heldout_every`-th episode is
           held out, so held-out frames come from episodes the training stream never sees
 """
@@ -63,9 +63,9 @@ def load_frames(path: str, image_size: int) -> tuple[np.ndarray, np.ndarray]:
                     episode.append(eps.astype(np.int64) + next_ep)
                     next_ep = int(episode[-1].max()) + 1 if len(imgs) else next_ep
                     continue
-        from dynin_jax.envs.mjx_libero.demo_writer import read_demos
-        for demo in read_demos(f):
-            both = np.concatenate([demo.agentview, demo.wrist])
+        from dynin_jax.data.demo_shards import read_demo_frames
+        for agentview, wrist in read_demo_frames(f):
+            both = np.concatenate([agentview, wrist])
             images.append(both)
             episode.append(np.full((len(both),), next_ep, np.int64))
             next_ep += 1
