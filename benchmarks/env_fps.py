@@ -144,7 +144,7 @@ def profile_mjx(env, state, action):
     solve = vm(lambda d: mjx.solve(m, mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d))))
     integ = vm(lambda d: mjx.implicit(m, d))
     ctrl = vm(lambda d: env.physics._inputs(d))
-    from dynin_jax.envs.mjx_libero import controller
+    from dynin_jax.envs.mjx_libero.physics import controller
     inputs = ctrl(d)
     goal = (inputs[6], inputs[7])
     osc = jax.jit(jax.vmap(lambda *x: controller.osc_torques(*x)))
@@ -166,7 +166,7 @@ def profile_warp(env, state, action, cams):
     """MJX-Warp: ms per control step of each stage (x substeps where the stage runs per substep). Warp's
     `mjx.step` is one fused call (collision, constraints, solver, integration), so it is timed as a whole."""
     from mujoco import mjx
-    from dynin_jax.envs.mjx_libero import controller
+    from dynin_jax.envs.mjx_libero.physics import controller
     m, sub, d = env.physics.m, env.cfg.sim.substeps, state.physics
     vm = lambda f: jax.jit(jax.vmap(f))  # noqa: E731
     fwd = vm(lambda d: mjx.forward(m, d))
@@ -205,7 +205,7 @@ def main(argv=None):
     impls = args.impl.split(",") if args.backend == "mjx" else ["c"]
     for impl in impls:
         if impl == "warp":
-            from dynin_jax.envs.mjx_libero.physics_mjx import warp_available
+            from dynin_jax.envs.mjx_libero.physics.mjx_backend import warp_available
             if not warp_available():
                 print(json.dumps({"impl": "warp", "skipped": "import warp failed"}), flush=True)
                 continue

@@ -17,7 +17,8 @@ from dynin_jax.config_variants import (ConfigError, check_range, check_type, loa
 from dynin_jax.convert import to_torch
 from dynin_jax.data.samples import compute_action_stats
 from dynin_jax.data.synthetic import generate_dataset
-from dynin_jax.envs.mjx_libero import experts, init_states, visualize
+from dynin_jax.envs.mjx_libero import experts, visualize
+from dynin_jax.envs.mjx_libero import generate_init_states as init_states
 from dynin_jax.eval import cli as eval_cli
 from dynin_jax.recipes import collect_demos as collect
 from dynin_jax.recipes import libero
@@ -287,7 +288,8 @@ def test_evaluate_names_the_source_flag(tmp_path, capsys, two_source_checkpoint,
     (experts.main, "python -m dynin_jax.envs.mjx_libero.experts", ["--suite", "gaol"], ["did you mean 'goal'"]),
     (experts.main, "python -m dynin_jax.envs.mjx_libero.experts", ["--suite", "goal", "--tasks", "99"],
      ["--tasks: '99' is not a task index of libero_goal"]),
-    (init_states.main, "python -m dynin_jax.envs.mjx_libero.init_states", ["--suite", "lng"], ["did you mean 'long'"]),
+    (init_states.main, "python -m dynin_jax.envs.mjx_libero.generate_init_states", ["--suite", "lng"],
+     ["did you mean 'long'"]),
     (visualize.main, "python -m dynin_jax.envs.mjx_libero.visualize", ["video", "--task", "libero_spatail/0"],
      ["--task: unknown suite 'libero_spatail'", "did you mean 'libero_spatial'"]),
     (visualize.main, "python -m dynin_jax.envs.mjx_libero.visualize", ["video", "--task", "libero_spatial/42"],

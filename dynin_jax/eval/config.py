@@ -201,7 +201,7 @@ def conditions(cfg: EvalConfig) -> list[Condition]:
         base.append(Condition())
     if not cfg.instructions:
         return base
-    from dynin_jax.envs.mjx_libero import instructions as mod
+    from dynin_jax.envs.mjx_libero.tasks import instructions as mod
     tracks = tuple(getattr(mod, "TRACKS", ()))
     for t in cfg.instructions:
         if t not in tracks:

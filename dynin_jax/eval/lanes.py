@@ -71,7 +71,7 @@ def instruction_for(env, task, track: str | None) -> str:
     if callable(fn):
         return fn(track) if track is not None else fn()
     if track is not None:
-        from dynin_jax.envs.mjx_libero import instructions
+        from dynin_jax.envs.mjx_libero.tasks import instructions
         return instructions.get(task, track)
     return env.instruction
 

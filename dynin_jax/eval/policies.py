@@ -167,7 +167,7 @@ def env_chunk(policy, chunk) -> np.ndarray:
     chunk = np.asarray(chunk, np.float32)
     convention = getattr(policy, "action_convention", "env")
     if convention == "standard":
-        from dynin_jax.envs.mjx_libero.controller import env_actions_from_standard
+        from dynin_jax.envs.mjx_libero.physics.controller import env_actions_from_standard
         chunk = env_actions_from_standard(chunk)
     elif convention != "env":
         raise ValueError(f"policy.action_convention must be 'standard' or 'env', got {convention!r}")

@@ -65,7 +65,7 @@ def _unit_instructions(units) -> dict:
         except (KeyError, ValueError):
             continue
         if u.condition.track is not None:
-            from dynin_jax.envs.mjx_libero import instructions
+            from dynin_jax.envs.mjx_libero.tasks import instructions
             text = instructions.get(task, u.condition.track)
         else:
             text = task.instruction

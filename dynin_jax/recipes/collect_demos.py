@@ -20,9 +20,10 @@ import time
 from tqdm import tqdm
 
 from dynin_jax.data import demo_shards
-from dynin_jax.envs.mjx_libero.collect import Demo, collect_task, select_tasks
-from dynin_jax.envs.mjx_libero.init_states import MAX_DEMOS_PER_TASK
+from dynin_jax.envs.mjx_libero.collect import Demo, collect_task
 from dynin_jax.envs.mjx_libero.render import RENDERERS, check_size
+from dynin_jax.envs.mjx_libero.tasks.init_states import MAX_DEMOS_PER_TASK
+from dynin_jax.envs.mjx_libero.tasks.suites import select_tasks
 
 
 def read_demos(path: str) -> list[Demo]:

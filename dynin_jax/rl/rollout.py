@@ -25,7 +25,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from dynin_jax.envs.mjx_libero.controller import env_actions_from_standard
+from dynin_jax.envs.mjx_libero.physics.controller import env_actions_from_standard
 
 
 @dataclasses.dataclass(frozen=True)

@@ -86,7 +86,8 @@ def test_random_demo_layouts_are_none_of_the_evaluation_states():
     """The protocol of the LIBERO recipe: demos from init='random' never start where an evaluation trial does."""
     import jax
 
-    from dynin_jax.envs.mjx_libero import init_states, tasks
+    from dynin_jax.envs.mjx_libero import tasks
+    from dynin_jax.envs.mjx_libero.tasks import init_states
     from dynin_jax.envs.mjx_libero.env import make
     stored_seeds = {init_states.task_seed(t) for s in tasks.SUITES for t in tasks.suite_tasks(s)}
     for suite in tasks.SUITES:
@@ -105,7 +106,8 @@ def test_random_demo_layouts_are_none_of_the_evaluation_states():
 def test_collect_records_each_random_demos_seed(tmp_path, capsys):
     import jax
 
-    from dynin_jax.envs.mjx_libero import init_states, tasks
+    from dynin_jax.envs.mjx_libero import tasks
+    from dynin_jax.envs.mjx_libero.tasks import init_states
     from dynin_jax.envs.mjx_libero.env import make
     rc = collect.main(["--suite", "libero_spatial", "--tasks", "2", "--episodes", "1", "--num-envs", "1",
                        "--image-size", "32", "--init", "random", "--out", str(tmp_path)])

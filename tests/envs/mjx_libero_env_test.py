@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from dynin_jax.envs import mjx_libero
-from dynin_jax.envs.mjx_libero import controller, xp as xpl
+from dynin_jax.envs.mjx_libero import xp as xpl
+from dynin_jax.envs.mjx_libero.physics import controller
 
 TASK = "libero_spatial/0"
 

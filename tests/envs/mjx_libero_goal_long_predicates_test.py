@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from dynin_jax.envs import mjx_libero
-from dynin_jax.envs.mjx_libero import predicates
-from dynin_jax.envs.mjx_libero.physics_c import CPhysics
+from dynin_jax.envs.mjx_libero.tasks import predicates
+from dynin_jax.envs.mjx_libero.physics.c_backend import CPhysics
 from dynin_jax.envs.mjx_libero.tasks import Pred
 
 

@@ -117,7 +117,7 @@ def test_goal_false_in_every_stored_initial_state(suite):
 
 
 def test_goal_states_regenerate_from_the_seed():
-    from dynin_jax.envs.mjx_libero import init_states
+    from dynin_jax.envs.mjx_libero import generate_init_states as init_states
     t = tasks.get_task("libero_goal/5")
     stored = mjx_libero.make(t.full_name).fixed_init_qpos
     np.testing.assert_allclose(init_states.generate(t), stored, atol=1e-5)

@@ -5,7 +5,8 @@ import re
 
 import pytest
 
-from dynin_jax.envs.mjx_libero import instructions, tasks
+from dynin_jax.envs.mjx_libero import tasks
+from dynin_jax.envs.mjx_libero.tasks import instructions
 
 # Eval prompts of the four suites (reference/libero_tasks.md section 2), spot checks incl. Goal and Long.
 EXPECTED_DIRECT = {

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dynin_jax.envs import mjx_libero
-from dynin_jax.envs.mjx_libero import robot
+from dynin_jax.envs.mjx_libero.scene import robot
 from dynin_jax.envs.mjx_libero.scene import SimConfig, build_xml, compile_task
 from dynin_jax.envs.mjx_libero.tasks import get_task
 

@@ -54,7 +54,7 @@ def test_mjx_batch_equals_single_runs(runs):
 
 
 def _warp():
-    from dynin_jax.envs.mjx_libero.physics_mjx import warp_available
+    from dynin_jax.envs.mjx_libero.physics.mjx_backend import warp_available
     return warp_available()
 
 

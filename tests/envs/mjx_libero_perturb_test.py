@@ -9,7 +9,9 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from dynin_jax.envs import mjx_libero  # sets MUJOCO_GL before mujoco is imported
-from dynin_jax.envs.mjx_libero import instructions, perturb, render, robot
+from dynin_jax.envs.mjx_libero import perturb, render
+from dynin_jax.envs.mjx_libero.scene import robot
+from dynin_jax.envs.mjx_libero.tasks import instructions
 from dynin_jax.envs.mjx_libero.perturb import Perturbation, parse_perturb
 
 import mujoco  # noqa: E402,I001

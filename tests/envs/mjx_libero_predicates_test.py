@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from dynin_jax.envs import mjx_libero
-from dynin_jax.envs.mjx_libero import predicates
+from dynin_jax.envs.mjx_libero.tasks import predicates
 from dynin_jax.envs.mjx_libero.tasks import Pred
 
 
@@ -23,7 +23,7 @@ def _evaluate(env, preds, qpos):
     """Compile `preds` on a fresh resolver and evaluate them at the (forwarded) qpos; returns (bools, data)."""
     res = predicates.Resolver(env.task, env.model, env.index)
     fns = [predicates.compile_pred(p, res) for p in preds]
-    from dynin_jax.envs.mjx_libero.physics_c import CPhysics
+    from dynin_jax.envs.mjx_libero.physics.c_backend import CPhysics
     phys = CPhysics(env.model, env.index, env.cfg.sim, np.array(res.pairs).reshape(-1, 2), 1)
     state = phys.init_state(qpos[None])
     ro = phys.readout(state)

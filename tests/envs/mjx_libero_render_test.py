@@ -57,7 +57,7 @@ def test_render_without_cameras_is_an_error():
 
 
 def _warp():
-    from dynin_jax.envs.mjx_libero.physics_mjx import warp_available
+    from dynin_jax.envs.mjx_libero.physics.mjx_backend import warp_available
     return warp_available()
 
 

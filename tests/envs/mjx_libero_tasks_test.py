@@ -56,7 +56,7 @@ def test_unknown_names_suggest_the_closest():
 def test_stored_initial_states_regenerate_from_the_seed():
     import numpy as np
 
-    from dynin_jax.envs.mjx_libero import init_states
+    from dynin_jax.envs.mjx_libero import generate_init_states as init_states
     task = tasks.get_task("libero_spatial/3")
     env = mjx_libero.make(task.full_name)
     stored = env.fixed_init_qpos

@@ -2,7 +2,7 @@
 
 import pytest
 
-from dynin_jax.envs.mjx_libero.physics_mjx import GRAPH_MODES, put_model_warp
+from dynin_jax.envs.mjx_libero.physics.mjx_backend import GRAPH_MODES, put_model_warp
 
 
 def test_unknown_graph_mode_is_an_error_naming_the_variable(monkeypatch):

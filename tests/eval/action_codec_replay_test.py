@@ -13,7 +13,7 @@ import pytest
 
 from dynin_jax.envs import mjx_libero
 from dynin_jax.envs.mjx_libero import experts
-from dynin_jax.envs.mjx_libero.controller import env_actions_from_standard, standard_from_env_actions
+from dynin_jax.envs.mjx_libero.physics.controller import env_actions_from_standard, standard_from_env_actions
 from dynin_jax.eval.policies import env_chunk
 from dynin_jax.tokenizers.action import ActionStats, detokenize_with_stats, tokenize_with_stats
 from dynin_jax.tokens import TokenSpace

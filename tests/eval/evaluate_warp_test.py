@@ -12,7 +12,7 @@ from dynin_jax.eval import EvalConfig, run_evaluation
 
 
 def _warp():
-    from dynin_jax.envs.mjx_libero.physics_mjx import warp_available
+    from dynin_jax.envs.mjx_libero.physics.mjx_backend import warp_available
     return warp_available()
 
 

@@ -157,7 +157,7 @@ def test_worker_environ_keeps_only_warp_rendering_workers_on_the_accelerator():
 
 def test_warp_rendering_workers_run_without_warp_graph_capture_unless_asked(monkeypatch):
     from dynin_jax.config_variants import worker_environ
-    from dynin_jax.envs.mjx_libero.physics_mjx import GRAPH_MODES
+    from dynin_jax.envs.mjx_libero.physics.mjx_backend import GRAPH_MODES
     monkeypatch.delenv("DYNIN_WARP_GRAPH_MODE", raising=False)
     assert worker_environ("warp", 2)["DYNIN_WARP_GRAPH_MODE"] == "none" and "none" in GRAPH_MODES
     assert "DYNIN_WARP_GRAPH_MODE" not in worker_environ("cpu") and "DYNIN_WARP_GRAPH_MODE" not in worker_environ()

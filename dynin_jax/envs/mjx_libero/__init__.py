@@ -2,6 +2,10 @@
 
     from dynin_jax.envs import mjx_libero
     env = mjx_libero.make('libero_spatial/0', num_envs=4, backend='c')
+
+Parts (README.md in this folder has the details): scene/ (robot, objects, MJCF assembly, layout sampler),
+physics/ (controller, C MuJoCo and MJX backends), tasks/ (the 40 tasks, predicates, initial states, instruction
+tracks), perturb/ (LIBERO-Plus), experts/ (scripted skills), render.py, env.py (the API), collect.py (expert demos).
 """
 
 import os as _os
@@ -15,9 +19,10 @@ if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
                                 "osmesa" if _cu.find_library("OSMesa") else "disable")
 
 from .env import Env, EnvConfig, EnvState, make  # noqa: E402
-from .scene import SimConfig  # noqa: E402
-from .controller import OSCConfig  # noqa: E402
-from .tasks import SUITE_ALIASES, SUITES, TASKS, get_task, suite_tasks  # noqa: E402
+from .physics.controller import OSCConfig  # noqa: E402
+from .scene.assembly import SimConfig  # noqa: E402
+from .tasks.spec import SUITE_ALIASES, SUITES  # noqa: E402
+from .tasks.suites import TASKS, get_task, suite_tasks  # noqa: E402
 
 
 def list_tasks(suite: str | None = None) -> list[str]:

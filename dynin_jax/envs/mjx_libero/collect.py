@@ -1,7 +1,7 @@
 """Scripted-expert demos of one task as `Demo` records (both cameras, 7-D actions, proprio, instruction, success).
 
 Episode i of a task starts from the task's stored initial state i (LIBERO's protocol; init='random': from a
-fresh layout whose seed no stored state used, `init_states.demo_seed`), ends at the first step whose goal
+fresh layout whose seed no stored state used, `tasks.init_states.demo_seed`), ends at the first step whose goal
 holds (LIBERO's demos stop there) or at the suite's step limit. Writing them to disk is the data side's job
 (`dynin_jax.data.demo_shards`; CLI: `python -m dynin_jax.recipes.collect_demos`).
 """
@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
-from .controller import env_actions_from_standard, standard_from_env_actions
-from .tasks import canonical_suite, suite_tasks
+from .env import make
+from .experts.expert import Expert
+from .physics.controller import env_actions_from_standard, standard_from_env_actions
+from .tasks.init_states import demo_seed
 
 
 @dataclasses.dataclass
@@ -21,7 +24,7 @@ class Demo:
     """agentview, wrist: uint8[T+1, H, W, 3]; actions: float32[T, 7] (LIBERO: gripper +1 closes);
     state: float32[T+1, 8] (eef pos, eef axis-angle, 2 finger joints); joint_pos: float32[T+1, 7].
     init_id: the stored initial state it started from (-1: a fresh layout); index: the demo's number within
-    its task; seed: the layout's seed under init='random' (init_states.demo_seed; -1 for stored states)."""
+    its task; seed: the layout's seed under init='random' (tasks.init_states.demo_seed; -1 for stored states)."""
     suite: str
     task: str
     instruction: str
@@ -69,11 +72,6 @@ def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: in
     from a fresh layout of the same placement regions, sampled from `init_states.demo_seed(task, i)` (no stored
     state's seed). backend='mjx' with impl='warp', or backend='c' with renderer='warp', render with the MJX-Warp
     batch renderer (GPU machines without OpenGL)."""
-    import jax
-
-    from .env import make
-    from .experts import Expert
-    from .init_states import demo_seed
     if init not in ("fixed", "random"):
         raise ValueError(f"init={init!r}; expected 'fixed' (stored states) or 'random' (fresh layouts)")
     env = None
@@ -120,18 +118,3 @@ def collect_task(task_name: str, episodes: int, *, num_envs: int, image_size: in
                        actions=np.stack([a[j] for a in acts[:T]]).astype(np.float32),
                        state=np.stack([f["state"][j] for f in frames[:T + 1]]).astype(np.float32),
                        joint_pos=np.stack([f["robot0_joint_pos"][j] for f in frames[:T + 1]]).astype(np.float32))
-
-
-def select_tasks(suite: str, spec: str) -> tuple[str, list]:
-    """(full suite name, its TaskSpecs chosen by `spec`: comma-separated indices, '' = all); ValueError naming
-    --suite or --tasks (the CLIs' flags)."""
-    try:
-        suite = canonical_suite(suite)
-    except ValueError as e:
-        raise ValueError(f"--suite: {e}") from None
-    tasks = suite_tasks(suite)
-    parts = [p.strip() for p in spec.split(",") if p.strip()]
-    bad = [p for p in parts if not (p.isdigit() and int(p) < len(tasks))]
-    if bad:
-        raise ValueError(f"--tasks: {bad[0]!r} is not a task index of {suite} (0..{len(tasks) - 1})")
-    return suite, [tasks[int(p)] for p in parts] if parts else tasks

@@ -19,13 +19,23 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
-from . import controller, init_states, perturb as perturb_lib, predicates, render, scene
+from . import render
 from . import xp as xpl
-from .layout import make_sampler
-from .readout import Readout
-from .tasks import TaskSpec, get_task
+from .perturb.perturber import Perturber
+from .perturb.spec import parse_perturb
+from .perturb.textures import augment_xml
+from .physics import controller
+from .physics.c_backend import CPhysics
+from .physics.mjx_backend import MJXPhysics, load_mjx
+from .physics.readout import Readout
+from .scene import assembly
+from .scene.layout import make_sampler
+from .tasks import init_states, instructions, predicates
+from .tasks.spec import TaskSpec
+from .tasks.suites import get_task
 
 BACKENDS = ("c", "mjx")
 INIT_MODES = ("fixed", "random")
@@ -49,10 +59,10 @@ class EnvState:
 class EnvConfig:
     backend: str = "c"
     impl: str = "jax"
-    sim: scene.SimConfig = scene.SimConfig()
+    sim: assembly.SimConfig = assembly.SimConfig()
     osc: controller.OSCConfig = controller.OSCConfig()
     init: str = "fixed"                 # 'fixed': LIBERO-style 50 stored states; 'random': fresh layout
-    cameras: tuple = ()                 # subset of scene.CAMERAS rendered into obs every step
+    cameras: tuple = ()                 # subset of assembly.CAMERAS rendered into obs every step
     image_size: Any = 128
     image_convention: str = "libero"
     renderer: str = "auto"              # 'cpu' | 'warp' | 'auto' (warp when impl='warp'); backend c + warp:
@@ -70,13 +80,13 @@ class Env:
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         for c in cfg.cameras:
-            if c not in scene.CAMERAS:
-                raise ValueError(f"unknown camera {c!r}; available: {scene.CAMERAS}")
+            if c not in assembly.CAMERAS:
+                raise ValueError(f"unknown camera {c!r}; available: {assembly.CAMERAS}")
         if cfg.renderer not in render.RENDERERS:
             raise ValueError(f"renderer must be 'auto', 'cpu' or 'warp', got {cfg.renderer!r}")
         if cfg.cameras:
             render.check_size(cfg.image_size)
-        pert = perturb_lib.parse_perturb(cfg.perturb) if cfg.perturb is not None else None
+        pert = parse_perturb(cfg.perturb) if cfg.perturb is not None else None
         pert = pert if pert else None
         cfg = dataclasses.replace(cfg, perturb=pert)
         self.task, self.num_envs, self.cfg = task, int(num_envs), cfg
@@ -84,8 +94,8 @@ class Env:
         if pert is not None and pert.background:
             self.model, self.index = _compile_with_backgrounds(task, cfg.sim)
         else:
-            self.model, self.index = scene.compile_task(task, cfg.sim)
-        self._perturber = perturb_lib.Perturber(pert, task, self.model, self.index) if pert is not None else None
+            self.model, self.index = assembly.compile_task(task, cfg.sim)
+        self._perturber = Perturber(pert, task, self.model, self.index) if pert is not None else None
         self.instruction = self.instruction_for()
         res = predicates.Resolver(task, self.model, self.index)
         self._goal = predicates.compile_goal(task.goal, res)
@@ -93,10 +103,8 @@ class Env:
         self._sample = make_sampler(task, self.model, self.index)
         self._fixed = None
         if cfg.backend == "c":
-            from .physics_c import CPhysics
             self.physics = CPhysics(self.model, self.index, cfg.sim, self.contact_pairs, self.num_envs)
         else:
-            from .physics_mjx import MJXPhysics
             self.physics = MJXPhysics(self.model, self.index, cfg.sim, self.contact_pairs, self.num_envs, cfg.impl)
         self._renderer = None
         if cfg.cameras:
@@ -126,7 +134,6 @@ class Env:
         """track None: the env's instruction (the eval prompt, or its language-perturbed rewrite, variant 0);
         else the instruction track 'direct' | 'commonsense' | 'indirect' (instructions.TRACKS)."""
         if track is not None:
-            from . import instructions
             return instructions.get(self.task, track)
         if self._perturber is None:
             return self.task.instruction
@@ -314,8 +321,7 @@ class Env:
             if self.cfg.backend == "c":
                 datas = self._host_datas(state)
             else:
-                from mujoco import mjx
-                datas = mjx.get_data(self.model, jax.device_get(state.physics))
+                datas = load_mjx().get_data(self.model, jax.device_get(state.physics))
                 if not isinstance(datas, list):
                     datas = [datas]
             overrides = None
@@ -335,7 +341,6 @@ class Env:
         return {f"{c}_image": v for c, v in images.items()}
 
     def _host_datas(self, state):
-        import mujoco
         p = self.physics
         p._load(state.physics)
         for d in p.datas:
@@ -364,9 +369,8 @@ def warm_warp_renderer(task_name: str = "libero_spatial/0", image_size=128) -> N
 @functools.lru_cache(maxsize=16)
 def _compile_with_backgrounds(task, sim):
     """(MjModel, SceneIndex) of the task scene plus the background-perturbation textures (same physics)."""
-    import mujoco
-    m = mujoco.MjModel.from_xml_string(perturb_lib.augment_xml(scene.build_xml(task, sim)))
-    return m, scene.index_scene(task, m)
+    m = mujoco.MjModel.from_xml_string(augment_xml(assembly.build_xml(task, sim)))
+    return m, assembly.index_scene(task, m)
 
 
 def make(name: str, num_envs: int = 1, *, backend: str = "c", **kwargs) -> Env:

@@ -13,7 +13,12 @@ from __future__ import annotations
 import atexit
 import os
 
+import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
+
+from .physics.mjx_backend import load_mjx, put_model_warp, warp_data_sizes
 
 RENDERERS = ("auto", "cpu", "warp")  # EnvConfig.renderer / --renderer
 
@@ -56,7 +61,6 @@ def gl_available() -> bool:
     global _GL_OK
     if _GL_OK is None:
         try:
-            import mujoco
             m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
             r = mujoco.Renderer(m, 16, 16)
             d = mujoco.MjData(m)
@@ -94,7 +98,6 @@ class CPURenderer:
     """Renders MjData worlds one at a time. cameras: names; size: (H, W)."""
 
     def __init__(self, model, cameras, size, convention="libero"):
-        import mujoco
         if convention not in CONVENTIONS:
             raise ValueError(f"image_convention must be one of {CONVENTIONS}, got {convention!r}")
         self.h, self.w = check_size(size)
@@ -114,7 +117,6 @@ class CPURenderer:
         overrides: optional list (one per world) of [(model field, row, value)] set on the model while that
         world is drawn (per-env cameras, lights, materials: see perturb.Perturber.overrides), then restored.
         """
-        import mujoco
         out = {c: np.empty((len(datas), self.h, self.w, 3), np.uint8) for c in self.cameras}
         for i, d in enumerate(datas):
             ov = overrides[i] if overrides is not None else None
@@ -160,8 +162,7 @@ class WarpBatchRenderer:  # pragma: no cover - needs warp-lang and a CUDA GPU
     """MJX-Warp batch renderer for impl='warp' worlds: call inside jit on batched Data."""
 
     def __init__(self, model, cameras, size, num_envs, convention="libero", depth=False):
-        import mujoco
-        from mujoco import mjx
+        mjx = load_mjx()
         self.h, self.w = check_size(size)
         self.convention = convention
         self.cam_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in cameras]
@@ -172,8 +173,7 @@ class WarpBatchRenderer:  # pragma: no cover - needs warp-lang and a CUDA GPU
 
     def render(self, m, d):
         """Batched (warp) Data -> ({camera: uint8[N, H, W, 3]}, d)."""
-        import jax.numpy as jnp
-        from mujoco import mjx
+        mjx = load_mjx()
         rc = self.rc.pytree()
         d = mjx.refit_bvh(m, d, rc)
         rgb, _, d = mjx.render(m, d, rc)
@@ -185,7 +185,7 @@ class WarpBatchRenderer:  # pragma: no cover - needs warp-lang and a CUDA GPU
 
     def depth(self, m, d, depth_scale: float = 10.0):
         """Batched Data -> ({camera: float32[N, H, W] metres}, d) (upright view; needs depth=True)."""
-        from mujoco import mjx
+        mjx = load_mjx()
         rc = self.rc.pytree()
         d = mjx.refit_bvh(m, d, rc)
         _, depth, d = mjx.render(m, d, rc)
@@ -199,14 +199,12 @@ class WarpStateRenderer:  # pragma: no cover - needs warp-lang (CUDA GPU for spe
     (no mocap bodies), so qpos is all a frame needs."""
 
     def __init__(self, model, cameras, size, num_envs, convention="libero"):
-        import jax
-        from mujoco import mjx
+        mjx = load_mjx()
         if model.nmocap:
             raise NotImplementedError(f"the state renderer poses scenes from qpos only; this model has "
                                       f"{model.nmocap} mocap bodies")
         self.n, self.nq = int(num_envs), int(model.nq)
         self.cameras = tuple(cameras)
-        from .physics_mjx import put_model_warp, warp_data_sizes
         m = put_model_warp(model)
         d0 = mjx.make_data(model, impl="warp", **warp_data_sizes(self.n))
         inner = WarpBatchRenderer(model, cameras, size, self.n, convention)

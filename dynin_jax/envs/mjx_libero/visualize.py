@@ -12,15 +12,19 @@ import argparse
 import os
 import sys
 
+import imageio.v2 as imageio
+import jax
 import numpy as np
+from PIL import Image, ImageDraw
 
+from .env import make
+from .experts.expert import Expert
 from .render import check_size
-from .scene import CAMERAS
-from .tasks import get_task
+from .scene.assembly import CAMERAS
+from .tasks.suites import get_task, suite_tasks
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
-    from PIL import Image, ImageDraw
     im = Image.fromarray(img)
     draw = ImageDraw.Draw(im)
     draw.rectangle([0, 0, im.width, 12], fill=(0, 0, 0))
@@ -31,10 +35,6 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 def contact_sheet(suites=("libero_spatial", "libero_object", "libero_goal", "libero_10"), size: int = 160,
                   cols: int = 5) -> np.ndarray:
     """uint8 image: agentview of init state 0 of every task, labelled '<suite> <index>'."""
-    import jax
-
-    from .env import make
-    from .tasks import suite_tasks
     tiles = []
     for suite in suites:
         for task in suite_tasks(suite):
@@ -51,10 +51,6 @@ def contact_sheet(suites=("libero_spatial", "libero_object", "libero_goal", "lib
 
 def expert_frames(task: str, num_envs: int = 4, size: int = 128, every: int = 2, camera: str = "agentview"):
     """list of uint8[H, num_envs * W, 3]: the expert solving init states 0..num_envs-1 side by side."""
-    import jax
-
-    from .env import make
-    from .experts import Expert
     env = make(task, num_envs=num_envs, cameras=(camera,), image_size=size, image_convention="upright")
     expert = Expert(env)
     state = env.reset(jax.random.split(jax.random.key(0), num_envs), init_ids=np.arange(num_envs))
@@ -75,11 +71,9 @@ def expert_frames(task: str, num_envs: int = 4, size: int = 128, every: int = 2,
 
 def write_video(frames, path: str, fps: int = 10):
     if path.endswith(".gif"):
-        from PIL import Image
         ims = [Image.fromarray(f).quantize(colors=96, method=Image.Quantize.MEDIANCUT) for f in frames]
         ims[0].save(path, save_all=True, append_images=ims[1:], duration=int(1000 / fps), loop=0, optimize=True)
     else:
-        import imageio.v2 as imageio
         imageio.mimwrite(path, frames, fps=fps)
 
 
@@ -116,7 +110,6 @@ def main(argv=None) -> int:
         ap.error(str(e))
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     if args.cmd == "sheet":
-        from PIL import Image
         Image.fromarray(contact_sheet(size=args.size)).save(args.out, optimize=True)
     else:
         write_video(expert_frames(args.task, args.num_envs, args.size, args.every, args.camera), args.out)

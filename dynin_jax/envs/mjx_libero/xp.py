@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -9,7 +11,6 @@ def namespace(*arrays):
     """jax.numpy if any argument is a jax array (or tracer), else numpy."""
     for a in arrays:
         if type(a).__module__.startswith(("jax", "jaxlib")):
-            import jax.numpy as jnp
             return jnp
     return np
 
@@ -17,7 +18,6 @@ def namespace(*arrays):
 def merge_rows(mask, new, old):
     """Pytree of [N, ...] arrays (numpy or jax, also under jit): row j from `new` where mask[j] (bool[N]),
     else from `old`. Leaves without the leading N axis (MJX-Warp's shared buffers) are taken from `old`."""
-    import jax
     n = np.shape(mask)[0]
 
     def pick(a, b):

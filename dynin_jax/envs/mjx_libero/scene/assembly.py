@@ -14,7 +14,7 @@ import numpy as np
 
 from . import objects as obj_lib
 from . import robot
-from .tasks import TaskSpec
+from ..tasks.spec import TaskSpec
 
 # Scene constants (reference/libero_tasks.md sections 1 and 4).
 TABLE_TOP_Z = 0.90

@@ -1,4 +1,5 @@
-"""LIBERO task definitions for the four suites: Spatial, Object, Goal, Long (reference/libero_tasks.md section 2).
+"""The 40 LIBERO tasks of the four suites (Spatial, Object, Goal, Long; reference/libero_tasks.md section 2) and
+their lookup by name, index or suite alias.
 
 Instructions are the eval prompts (file-name form); `language` is the BDDL `(:language ...)`; goals are
 the BDDL `(:goal (And ...))` lists; regions are the BDDL `(:ranges ...)` in the workspace frame.
@@ -6,62 +7,11 @@ the BDDL `(:goal (And ...))` lists; regions are the BDDL `(:ranges ...)` in the 
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import math
 
-SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
-SUITE_ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal", "long": "libero_10"}
-# OpenVLA's per-suite limits (after LIBERO's 10 no-op wait steps, which the stored initial states include).
-MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
-
-
-@dataclasses.dataclass(frozen=True)
-class Pred:
-    """One BDDL goal/init predicate, e.g. Pred('On', ('akita_black_bowl_1', 'plate_1'))."""
-    name: str
-    args: tuple
-
-
-@dataclasses.dataclass(frozen=True)
-class Region:
-    """Table/floor region (x0, y0, x1, y1) in the workspace frame, with a yaw range."""
-    x0: float
-    y0: float
-    x1: float
-    y1: float
-    yaw: tuple = (0.0, 0.0)
-
-    @property
-    def centre(self):
-        return (0.5 * (self.x0 + self.x1), 0.5 * (self.y0 + self.y1))
-
-    @property
-    def half(self):
-        return (0.5 * (self.x1 - self.x0), 0.5 * (self.y1 - self.y0))
-
-
-@dataclasses.dataclass(frozen=True, eq=False)  # identity hash: tasks are registry singletons
-class TaskSpec:
-    suite: str
-    index: int
-    name: str                 # LIBERO file name (no .bddl)
-    instruction: str          # eval prompt (file name with spaces)
-    language: str             # BDDL :language
-    scene: str                # 'tabletop' | 'floor' | 'kitchen' | 'living_room' | 'study' (scene.SCENES)
-    workspace: str            # 'main_table' | 'floor' | 'kitchen_table' | 'living_room_table' | 'study_table'
-    objects: tuple            # ((instance, type), ...) movable objects, BDDL order
-    fixtures: tuple           # ((instance, type, region_name), ...)
-    regions: dict             # region name -> Region (workspace-local names, e.g. 'plate_region')
-    init: tuple               # Pred tuple (On/In placements in placement order)
-    init_joints: tuple        # ((joint name, (lo, hi)), ...) fixture joints not at 0
-    goal: tuple               # Pred tuple
-    max_steps: int
-    scene_id: str = ""        # LIBERO scene file prefix (libero_10), e.g. 'KITCHEN_SCENE3'
-
-    @property
-    def full_name(self) -> str:
-        return f"{self.suite}/{self.name}"
+from .spec import (MAX_STEPS, SUITE_ALIASES, SUITES, Pred, Region, TaskSpec, fixtures_from_init, init_joints_from,
+                   parse_preds)
 
 
 def _name(instruction: str) -> str:
@@ -175,47 +125,6 @@ def _object_tasks():
     return out
 
 
-def parse_preds(text: str) -> tuple:
-    """'(On a b) (Open c)' (BDDL, verbatim) -> (Pred('On', ('a', 'b')), Pred('Open', ('c',)))."""
-    out = []
-    for chunk in text.replace("(And", "").split("("):
-        chunk = chunk.strip().rstrip(")").strip()
-        if chunk:
-            name, *args = chunk.split()
-            out.append(Pred(name, tuple(args)))
-    return tuple(out)
-
-
-def _fixtures_from_init(init, fixture_types, workspace):
-    """Fixture (instance, type, region) triples from the verbatim `(On fixture_N <workspace>_<region>)` lines."""
-    out = []
-    for p in init:
-        if p.name == "On" and p.args[0].rsplit("_", 1)[0] in fixture_types:
-            out.append((p.args[0], p.args[0].rsplit("_", 1)[0], p.args[1][len(workspace) + 1:]))
-    return tuple(out)
-
-
-def _init_joints(init, fixtures):
-    """Fixture joint starting ranges from init `(Open x)` / `(Turnon x)` (libero_tasks.md section 5 samplers)."""
-    part_joint = {"top_region": "top_level", "middle_region": "middle_level", "bottom_region": "bottom_level"}
-    out = []
-    for p in init:
-        if len(p.args) != 1:
-            continue
-        (x,) = p.args
-        inst = next(f for f, _, _ in fixtures if x == f or x.startswith(f + "_"))
-        ftype = next(t for f, t, _ in fixtures if f == inst)
-        if p.name == "Open" and "cabinet" in ftype:
-            out.append((f"{inst}_{part_joint[x[len(inst) + 1:]]}", (-0.16, -0.14)))
-        elif p.name == "Open" and "microwave" in ftype:
-            out.append((f"{inst}_microjoint", (-2.094, -1.3)))
-        elif p.name == "Turnon":
-            out.append((f"{inst}_button", (0.5, 2.1)))
-        else:
-            raise ValueError(f"no initial joint range for {p}")
-    return tuple(out)
-
-
 _FIXTURE_TYPES = ("wooden_cabinet", "white_cabinet", "flat_stove", "wine_rack", "microwave", "desk_caddy")
 
 
@@ -259,7 +168,7 @@ _GOAL = (
 
 
 def _goal_tasks():
-    fixtures = _fixtures_from_init(_GOAL_INIT, _FIXTURE_TYPES, "main_table")
+    fixtures = fixtures_from_init(_GOAL_INIT, _FIXTURE_TYPES, "main_table")
     return [TaskSpec(suite="libero_goal", index=i, name=_name(instr), instruction=instr, language=language,
                      scene="tabletop", workspace="main_table", objects=_GOAL_OBJECTS, fixtures=fixtures,
                      regions=_GOAL_REGIONS, init=_GOAL_INIT, init_joints=(), goal=parse_preds(goal),
@@ -369,14 +278,14 @@ def _long_tasks():
     for i, (scene_id, instr, init_text, goal) in enumerate(_LONG):
         scene, ws, regions = _LONG_SCENES[scene_id]
         init = parse_preds(init_text)
-        fixtures = _fixtures_from_init(init, _FIXTURE_TYPES, ws)
+        fixtures = fixtures_from_init(init, _FIXTURE_TYPES, ws)
         fixture_names = {f for f, _, _ in fixtures}
         objects = tuple((p.args[0], p.args[0].rsplit("_", 1)[0]) for p in init
                         if len(p.args) == 2 and p.args[0] not in fixture_names)
         out.append(TaskSpec(
             suite="libero_10", index=i, name=f"{scene_id}_{_name(instr)}", instruction=instr, language=instr,
             scene=scene, workspace=ws, objects=objects, fixtures=fixtures,
-            regions={f"{k}_region": v for k, v in regions.items()}, init=init, init_joints=_init_joints(init, fixtures),
+            regions={f"{k}_region": v for k, v in regions.items()}, init=init, init_joints=init_joints_from(init, fixtures),
             goal=parse_preds(goal), max_steps=MAX_STEPS["libero_10"], scene_id=scene_id))
     return out
 
@@ -426,3 +335,18 @@ def get_task(name: str) -> TaskSpec:
     hint = difflib.get_close_matches(task.replace(" ", "_"), names, n=1, cutoff=0.3)
     raise ValueError(f"unknown task {name!r}" + (f"; did you mean '{suite}/{hint[0]}'?" if hint else "")
                      + f" ({len(names)} tasks in {suite}; use '{suite}/<index>' or list_tasks('{suite}'))")
+
+
+def select_tasks(suite: str, spec: str) -> tuple[str, list]:
+    """(full suite name, its TaskSpecs chosen by `spec`: comma-separated indices, '' = all); ValueError naming
+    --suite or --tasks (the CLIs' flags)."""
+    try:
+        suite = canonical_suite(suite)
+    except ValueError as e:
+        raise ValueError(f"--suite: {e}") from None
+    tasks = suite_tasks(suite)
+    parts = [p.strip() for p in spec.split(",") if p.strip()]
+    bad = [p for p in parts if not (p.isdigit() and int(p) < len(tasks))]
+    if bad:
+        raise ValueError(f"--tasks: {bad[0]!r} is not a task index of {suite} (0..{len(tasks) - 1})")
+    return suite, [tasks[int(p)] for p in parts] if parts else tasks

@@ -12,8 +12,8 @@ import dataclasses
 
 import numpy as np
 
-from . import xp as xpl
-from .robot import FINGER_OPEN, TORQUE_LIMIT
+from .. import xp as xpl
+from ..scene.robot import FINGER_OPEN, TORQUE_LIMIT
 
 
 @dataclasses.dataclass(frozen=True)

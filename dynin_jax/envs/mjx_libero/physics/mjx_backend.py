@@ -9,14 +9,22 @@ its contacts sit in one buffer for all worlds, read per world by `readout`.
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from . import controller
 from .readout import Readout
+
+
+def load_mjx():
+    """mujoco.mjx, imported on first use instead of with this module: the C backend (and every CLI printing JSON)
+    then skips its ~1 s import and the two "Failed to import warp" lines it prints on stdout without warp-lang."""
+    from mujoco import mjx
+    return mjx
 
 
 def warp_data_sizes(num_envs: int) -> dict:
@@ -31,19 +39,19 @@ def put_model_warp(model):
     """mjx.put_model(model, impl='warp') with the CUDA-graph mode from $DYNIN_WARP_GRAPH_MODE (default 'warp',
     MJX's own default). 'none' launches the kernels without graph capture: the way out when Warp's capture
     fails inside a process ("Warp error: unknown stream"), at some launch overhead per call."""
-    import os
     name = os.environ.get("DYNIN_WARP_GRAPH_MODE", "warp").strip().lower()
     if name not in GRAPH_MODES:
         raise ValueError(f"DYNIN_WARP_GRAPH_MODE must be one of {GRAPH_MODES}, got {name!r}")
+    mjx = load_mjx()
     if name == "warp":
         return mjx.put_model(model, impl="warp")
-    import warp as wp
+    import warp as wp  # optional extra (mujoco-mjx[warp])
     return mjx.put_model(model, impl="warp", graph_mode=getattr(wp.JaxCallableGraphMode, name.upper()))
 
 
 def warp_available() -> bool:
     try:
-        import warp  # noqa: F401
+        import warp  # noqa: F401 - optional extra: probing for it is the point
     except Exception:  # pragma: no cover - depends on the machine
         return False
     return True
@@ -58,8 +66,9 @@ class MJXPhysics:
         self.m_host, self.idx, self.sim, self.impl, self.num_envs = model, index, sim, impl, num_envs
         self.pairs = np.asarray(contact_pairs, dtype=np.int32).reshape(-1, 2)
         kw = warp_data_sizes(num_envs) if impl == "warp" else {}
-        self.m = put_model_warp(model) if impl == "warp" else mjx.put_model(model, impl=impl)
-        self._data0 = mjx.make_data(model, impl=impl, **kw)
+        self._mjx = load_mjx()
+        self.m = put_model_warp(model) if impl == "warp" else self._mjx.put_model(model, impl=impl)
+        self._data0 = self._mjx.make_data(model, impl=impl, **kw)
         self._geom_entity = jnp.asarray(index.geom_entity)
         self._arm_dof = jnp.asarray(index.arm_dof)
         self._arm_qpos = jnp.asarray(index.arm_qpos)
@@ -67,9 +76,9 @@ class MJXPhysics:
     # -- single-env functions (vmapped by the env) ----------------------------------------------------
     def _pos_vel(self, d):
         if self.impl == "warp":
-            return mjx.forward(self.m, d)
-        d = mjx.fwd_position(self.m, d)
-        return mjx.fwd_velocity(self.m, d)
+            return self._mjx.forward(self.m, d)
+        d = self._mjx.fwd_position(self.m, d)
+        return self._mjx.fwd_velocity(self.m, d)
 
     def init_one(self, qpos, qvel):
         d = self._data0.replace(qpos=qpos.astype(self._data0.qpos.dtype), qvel=qvel.astype(self._data0.qvel.dtype))
@@ -77,7 +86,7 @@ class MJXPhysics:
 
     def _inputs(self, d):
         idx = self.idx
-        jacp, jacr = mjx.jac(self.m, d, d.site_xpos[idx.eef_site], idx.hand_body)     # [nv, 3] each
+        jacp, jacr = self._mjx.jac(self.m, d, d.site_xpos[idx.eef_site], idx.hand_body)     # [nv, 3] each
         jp, jr = jacp[self._arm_dof].T, jacr[self._arm_dof].T
         mass = self._full_m(d)[self._arm_dof][:, self._arm_dof]
         return (jp, jr, mass, d.qfrc_bias[self._arm_dof], d.qpos[self._arm_qpos], d.qvel[self._arm_dof],
@@ -86,7 +95,7 @@ class MJXPhysics:
     def _full_m(self, d):
         """Dense mass matrix. Warp keeps MuJoCo's compressed row format in d._impl.M (1-D)."""
         if self.impl == "jax" or d._impl.M.ndim == 2:
-            return mjx.full_m(self.m, d)
+            return self._mjx.full_m(self.m, d)
         mh = self.m_host
         i = np.repeat(np.arange(mh.nv), mh.M_rownnz)
         mat = jnp.zeros((mh.nv, mh.nv), d._impl.M.dtype).at[(i, mh.M_colind)].set(d._impl.M)
@@ -95,14 +104,14 @@ class MJXPhysics:
     def _finish_substep(self, d):
         m = self.m
         if self.impl == "warp":
-            return mjx.step(m, d)
-        d = mjx.fwd_actuation(m, d)
-        d = mjx.fwd_acceleration(m, d)
+            return self._mjx.step(m, d)
+        d = self._mjx.fwd_actuation(m, d)
+        d = self._mjx.fwd_acceleration(m, d)
         if d._impl.efc_J.size == 0:
             d = d.replace(qacc=d.qacc_smooth)
         else:
-            d = mjx.solve(m, d)
-        d = mjx.implicit(m, d)
+            d = self._mjx.solve(m, d)
+        d = self._mjx.implicit(m, d)
         return self._pos_vel(d)
 
     def control_step_one(self, d, goal_pos, goal_rot, q_null, grip, grip_action, osc_cfg):

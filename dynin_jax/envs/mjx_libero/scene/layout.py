@@ -15,7 +15,7 @@ import numpy as np
 
 from . import objects as obj_lib
 from . import robot
-from .scene import SCENES
+from .assembly import SCENES
 
 ARM_NOISE_STD = 0.02
 SUPPORT_XY_NOISE = 0.01

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from typing import Callable
 
-from . import xp as xpl
-from .tasks import Pred
+from .. import xp as xpl
+from .spec import Pred
 
 ON_XY_TOL = 0.03          # On(a, b) horizontal distance of body origins
 ON_SITE_BELOW = 0.005     # On(a, site): h_z - 0.005 < d_z < h_z + 0.10

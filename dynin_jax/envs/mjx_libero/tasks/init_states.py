@@ -1,12 +1,12 @@
 """50 fixed initial states per task: generated reproducibly from a seed, settled, stored as float32 qpos.
 
 File: assets/init_states/<suite>.npz with `task<k>` -> float32[50, nq] and `seed`. Regenerate with
-`python -m dynin_jax.envs.mjx_libero.init_states --suite libero_spatial`.
+`python -m dynin_jax.envs.mjx_libero.generate_init_states --suite libero_spatial` (the generator steps the env, so
+it lives above it; this module only finds, seeds and loads the states the env starts from).
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import zlib
 
@@ -38,21 +38,11 @@ def demo_seed(task, index: int) -> int:
     return DEMO_BASE_SEED + (zlib.crc32(task.full_name.encode()) % 100_000) * MAX_DEMOS_PER_TASK + int(index)
 
 
-def generate(task, num: int = NUM_STATES, settle_steps: int = 10) -> np.ndarray:
-    """Sample `num` layouts from the task's seed, settle them with the C backend; float32 [num, nq]."""
-    import jax
-
-    from .env import make
-    env = make(task.full_name, num_envs=num, backend="c", init="random", settle_steps=settle_steps)
-    state = env.reset(jax.random.split(jax.random.key(task_seed(task)), num))
-    return np.asarray(state.ro.qpos, np.float32)
-
-
 def load(task, nq: int) -> np.ndarray:
     p = path(task.suite)
     if not os.path.exists(p):
         raise FileNotFoundError(f"no initial states for {task.suite} at {p}; generate them with "
-                                f"`python -m dynin_jax.envs.mjx_libero.init_states --suite {task.suite}`")
+                                f"`python -m dynin_jax.envs.mjx_libero.generate_init_states --suite {task.suite}`")
     with np.load(p) as f:
         key = f"task{task.index}"
         if key not in f:
@@ -61,26 +51,3 @@ def load(task, nq: int) -> np.ndarray:
     if q.ndim != 2 or q.shape[1] != nq:
         raise ValueError(f"{p}:{key} has shape {q.shape}, expected [*, {nq}] for the current scene; regenerate")
     return q
-
-
-def main(argv=None):
-    from .tasks import canonical_suite, suite_tasks
-    ap = argparse.ArgumentParser(prog="python -m dynin_jax.envs.mjx_libero.init_states", description=__doc__)
-    ap.add_argument("--suite", required=True)
-    args = ap.parse_args(argv)
-    try:
-        args.suite = canonical_suite(args.suite)
-    except ValueError as e:
-        ap.error(f"--suite: {e}")
-    os.makedirs(_DIR, exist_ok=True)
-    out = {"seed": np.int64(BASE_SEED)}
-    for t in suite_tasks(args.suite):
-        out[f"task{t.index}"] = generate(t)
-        print(f"{t.full_name}: {out[f'task{t.index}'].shape}", flush=True)
-    tmp = path(args.suite) + ".tmp.npz"
-    np.savez_compressed(tmp, **out)
-    os.replace(tmp, path(args.suite))
-
-
-if __name__ == "__main__":
-    main()

@@ -14,12 +14,12 @@ import functools
 import json
 import os
 
+from .spec import SUITE_ALIASES, SUITES
+
 TRACKS = ("direct", "commonsense", "indirect")
 TRACK_NUMBERS = {"direct": 1, "commonsense": 3, "indirect": 4}
 ID_TRACKS = ("direct",)
 OOD_TRACKS = ("commonsense", "indirect")
-SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
-SUITE_ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal", "long": "libero_10"}
 PATH = os.path.join(os.path.dirname(__file__), "assets", "instructions.json")
 
 
