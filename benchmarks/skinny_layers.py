@@ -10,7 +10,7 @@ the step's floor is the weight bytes over the card's bandwidth. This script time
 - `stacked_scan`:   [L, ...] stacked arrays under `lax.scan` (what training and the decoder use);
 - `fused_scan`:     [L, ...] stacked under `lax.scan`, with q/k/v in one [D, 3D] matrix and gate/up in one
   [D, 2F] matrix (fewer, wider GEMMs: at M=35 a D x D GEMM has few output tiles for the card's SMs);
-- `pallas_scan`:    `stacked_scan` with every GEMM through `dynin_jax.model.skinny_matmul` (narrow column
+- `pallas_scan`:    `stacked_scan` with every GEMM through `benchmarks/skinny_matmul.py` (narrow column
   blocks, optional split-K), once per tiling in `--pallas-blocks`;
 - each also inside a `lax.while_loop` of `--loop-steps` iterations that closes over the weights, as the
   decoder's loop does (`*_in_loop`, time per iteration).
@@ -39,7 +39,7 @@ import jax.numpy as jnp
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from benchmarks.common import median_ms  # noqa: E402
-from dynin_jax.model.skinny_matmul import SkinnyBlocks, skinny_matmul  # noqa: E402
+from benchmarks.skinny_matmul import SkinnyBlocks, skinny_matmul  # noqa: E402
 
 MATS = ("q", "k", "v", "o", "gate", "up", "down")
 

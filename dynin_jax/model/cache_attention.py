@@ -13,6 +13,7 @@ Pallas-Triton on a GPU; elsewhere it runs in Pallas' interpreter (tests, CPU), w
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -22,9 +23,38 @@ import numpy as np
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from dynin_jax.model.skinny_matmul import Tiling, triton_params, triton_rows
-
 _NEG = -1e30  # finite "minus infinity": masked logits, and the running max before any valid key
+
+
+class Tiling:
+    """Mixin of the Pallas tilings: 'AxBx...' text <-> the dataclass's int fields (trailing ones optional)."""
+
+    @classmethod
+    def parse(cls, text: str):
+        names = [f.name for f in dataclasses.fields(cls)]
+        try:
+            vals = [int(v) for v in text.lower().split("x")]
+        except ValueError:
+            vals = []
+        if not 1 <= len(vals) <= len(names) or min(vals) < 1:
+            example = "x".join(str(getattr(cls(), n)) for n in names)
+            raise ValueError(f"{cls.__name__} {text!r}: expected '{' x '.join(names[:1])} [x {' x '.join(names[1:])}]' "
+                             f"of positive integers, e.g. '{example}'")
+        return cls(*vals)
+
+    def tag(self) -> str:
+        return "x".join(str(getattr(self, f.name)) for f in dataclasses.fields(self))
+
+
+def triton_rows(m: int) -> int:
+    """Rows to pad m to: Triton's dot needs >= 16 rows and power-of-two block sides."""
+    return max(16, 1 << (m - 1).bit_length())
+
+
+def triton_params(num_warps: int, num_stages: int):
+    """Pallas-Triton compiler parameters (the class is named differently across jax versions)."""
+    cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams", None)
+    return None if cls is None else cls(num_warps=num_warps, num_stages=num_stages)
 
 
 @dataclass(frozen=True)

@@ -7,12 +7,12 @@ optionally, a slice of K (`split_k`), so there are enough programs to fill the c
 [K / split_k, block_n] slab of `w` in `block_k`-row steps against all (padded) rows of `x`.
 
 Lowered through Pallas-Triton on a GPU; elsewhere it runs in Pallas' interpreter (tests, CPU), which
-is exact but slow.
+is exact but slow. A probe of `skinny_layers.py --variants pallas_scan`: it did not beat the library GEMMs,
+so decoding does not use it (benchmarks/RESULTS.md, decode latency).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -20,25 +20,7 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-
-class Tiling:
-    """Mixin of the Pallas tilings: 'AxBx...' text <-> the dataclass's int fields (trailing ones optional)."""
-
-    @classmethod
-    def parse(cls, text: str):
-        names = [f.name for f in dataclasses.fields(cls)]
-        try:
-            vals = [int(v) for v in text.lower().split("x")]
-        except ValueError:
-            vals = []
-        if not 1 <= len(vals) <= len(names) or min(vals) < 1:
-            example = "x".join(str(getattr(cls(), n)) for n in names)
-            raise ValueError(f"{cls.__name__} {text!r}: expected '{' x '.join(names[:1])} [x {' x '.join(names[1:])}]' "
-                             f"of positive integers, e.g. '{example}'")
-        return cls(*vals)
-
-    def tag(self) -> str:
-        return "x".join(str(getattr(self, f.name)) for f in dataclasses.fields(self))
+from dynin_jax.model.cache_attention import Tiling, triton_params, triton_rows
 
 
 @dataclass(frozen=True)
@@ -53,11 +35,6 @@ class SkinnyBlocks(Tiling):
     num_stages: int = 3
 
 
-def triton_rows(m: int) -> int:
-    """Rows to pad m to: Triton's dot needs >= 16 rows and power-of-two block sides."""
-    return max(16, 1 << (m - 1).bit_length())
-
-
 def _kernel(x_ref, w_ref, o_ref, *, block_k: int, steps: int):
     def body(i, acc):
         ks = pl.ds(pl.multiple_of(i * block_k, block_k), block_k)
@@ -65,16 +42,6 @@ def _kernel(x_ref, w_ref, o_ref, *, block_k: int, steps: int):
 
     acc = jax.lax.fori_loop(0, steps, body, jnp.zeros(o_ref.shape, jnp.float32))
     o_ref[...] = acc.astype(o_ref.dtype)
-
-
-def triton_params(num_warps: int, num_stages: int):
-    """Pallas-Triton compiler parameters (the class is named differently across jax versions)."""
-    try:
-        from jax.experimental.pallas import triton as plgpu
-    except ImportError:  # pragma: no cover - every supported jax has it
-        return None
-    cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams", None)
-    return None if cls is None else cls(num_warps=num_warps, num_stages=num_stages)
 
 
 @functools.partial(jax.jit, static_argnames=("blocks", "interpret"))

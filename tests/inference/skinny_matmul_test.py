@@ -1,10 +1,10 @@
-"""dynin_jax.model.skinny_matmul: the few-row Pallas GEMM (interpreted on CPU) against numpy."""
+"""benchmarks/skinny_matmul.py: the few-row Pallas GEMM (interpreted on CPU) against numpy."""
 
 import numpy as np
 import pytest
 import jax.numpy as jnp
 
-from dynin_jax.model.skinny_matmul import SkinnyBlocks, skinny_matmul
+from benchmarks.skinny_matmul import SkinnyBlocks, skinny_matmul
 
 
 @pytest.mark.parametrize("lead,k,n,blocks", [
