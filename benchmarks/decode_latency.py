@@ -37,13 +37,15 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from benchmarks.profile_summary import summarize, trace_calls  # noqa: E402
 from dynin_jax import model as model_lib  # noqa: E402
-from dynin_jax.model.attention import is_pallas, pallas_blocks  # noqa: E402
-from dynin_jax.inference.decode import (CACHED_ATTENTION, DECODE_COMPILER_OPTIONS,  # noqa: E402
-                                       cached_step_attention)
+from dynin_jax.data.samples import ExampleSampler, tokenize_episode  # noqa: E402
+from dynin_jax.data.synthetic import generate_dataset  # noqa: E402
 from dynin_jax.inference import (DecodeSettings, SpanSchedule, build_query, fused_decode_params,  # noqa: E402
                                  make_decoder, model_backbone, single_layout)
-from dynin_jax.inference.layouts import instruction_span  # noqa: E402
-from dynin_jax.objectives import LayoutConfig  # noqa: E402
+from dynin_jax.inference.backbone import cached_step_attention, check_context_attention  # noqa: E402
+from dynin_jax.inference.fidelity import action_fidelity  # noqa: E402
+from dynin_jax.inference.layouts import DecodeLayout, instruction_span  # noqa: E402
+from dynin_jax.inference.policy import Policy  # noqa: E402
+from dynin_jax.objectives import LayoutConfig, make_layout as spec_layout, serialize  # noqa: E402
 from dynin_jax.tokens import Modality, TokenSpace  # noqa: E402
 
 PAPER_MS = {"base": 3795.7, "bl7": 383.6, "bl35": 130.2}   # B200, paper Table dinfer_control_tradeoff
@@ -117,18 +119,14 @@ def latency_run(args) -> None:
     space = TokenSpace.dynin_omni() if args.preset in ("1b", "8b") else TokenSpace.tiny()
     impl = args.attention or ("cudnn" if jax.default_backend() == "gpu" and args.dtype != "float32" else "xla")
     cfg = model_lib.ModelConfig.preset(args.preset, space.total, dtype=args.dtype, param_dtype=args.dtype,
-                                       attention_impl=impl, max_seq_len=max(4096, args.context + 64),
-                                       scan_layers=not args.unroll_layers)
+                                       attention_impl=impl, max_seq_len=max(4096, args.context + 64))
     lc = make_layout(args.context, args.chunk)
     layout = single_layout("po", lc, po_goal=True)
     emit(kind="setup", backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
-         preset=args.preset, dtype=args.dtype, attention=impl, scan_layers=not args.unroll_layers,
-         projections=args.projections, pad_rows=args.pad_rows, cached_layers=args.cached_layers,
-         triton_gemm=args.triton_gemm, cached_attention=args.cached_attention, last_layer=args.last_layer,
+         preset=args.preset, dtype=args.dtype, attention=impl, scan_layers=cfg.scan_layers,
          xla_flags=os.environ.get("XLA_FLAGS", ""),
          context_attention=args.context_attention,
-         context_attention_resolved=cached_step_attention(args.context_attention, cfg.head_dim,
-                                                          args.cached_attention == "in_place"),
+         context_attention_resolved=cached_step_attention(args.context_attention, cfg.head_dim),
          seq_len=layout.length, context=layout.length - args.chunk, chunk=args.chunk, batch=args.batch,
          params=cfg.num_params(), jax=jax.__version__)
 
@@ -144,14 +142,9 @@ def latency_run(args) -> None:
              "goal_image": rng.integers(*vis, (args.batch, lc.image_tokens)),
              "instruction": instruction_span([list(range(65, 85))] * args.batch, lc.instruction_len, space)}
     tokens = jnp.asarray(build_query(layout, parts, space, args.batch))
-    fused = args.projections == "fused"
-    backbone = model_backbone(graphdef, context_attention_impl=args.context_attention,
-                              fused_projections=fused, pad_rows=args.pad_rows,
-                              unroll_cached_layers=args.cached_layers == "unrolled",
-                              cached_attention=args.cached_attention, last_layer_rows=args.last_layer == "rows")
-    options = {"xla_gpu_enable_triton_gemm": True} if args.triton_gemm else DECODE_COMPILER_OPTIONS
-    if fused:  # one copy of the layer weights on the device, in the 4-GEMM layout
-        params = jax.block_until_ready(jax.jit(fused_decode_params)(params))
+    # what Policy decodes with: q/k/v and gate/up fused, one copy of the layer weights on the device
+    backbone = model_backbone(graphdef, context_attention_impl=args.context_attention, fused_projections=True)
+    params = jax.block_until_ready(jax.jit(fused_decode_params)(params))
     key = jax.random.key(0)
     caches = {"both": ("none", "prefix"), "none": ("none",), "prefix": ("prefix",)}[args.cache]
 
@@ -160,7 +153,7 @@ def latency_run(args) -> None:
     def program(action: SpanSchedule, cache: str):
         if (action, cache) not in programs:  # one compile per distinct program (8b compiles are slow)
             programs[action, cache] = make_decoder(backbone, layout, space, DecodeSettings(action=action, cache=cache),
-                                                   num_bins=args.num_bins, compiler_options=options)
+                                                   num_bins=args.num_bins)
         dec = programs[action, cache]
         return lambda: dec(params, tokens, key)
 
@@ -216,10 +209,6 @@ def latency_run(args) -> None:
 def heldout_po(policy, n: int, seed: int):
     """(queries int32[n, L] with the action span masked, target action ids int32[n, 35]) from generated
     episodes that the tiny run never saw (another seed), tokenized with the checkpoint's statistics."""
-    from dynin_jax.data.samples import ExampleSampler, tokenize_episode
-    from dynin_jax.data.synthetic import generate_dataset
-    from dynin_jax.inference.layouts import DecodeLayout
-    from dynin_jax.objectives import make_layout as spec_layout, serialize
     d = types.SimpleNamespace(**policy.meta["config"]["data"])  # the run's training data section
     if d.source != "synthetic":
         raise SystemExit(f"--agreement builds held-out data for data.source='synthetic' runs; got {d.source!r}")
@@ -240,8 +229,6 @@ def heldout_po(policy, n: int, seed: int):
 
 
 def agreement_run(args) -> None:
-    from dynin_jax.inference.fidelity import action_fidelity
-    from dynin_jax.inference.policy import Policy
     policy = Policy.load(args.agreement, composition="action_only")
     layout, tokens, targets = heldout_po(policy, args.examples, args.seed)
     bb = policy.composer.backbone
@@ -268,16 +255,11 @@ def agreement_run(args) -> None:
 
 
 def _context_attention(text: str) -> str:
-    """--context-attention: auto, xla, cudnn, pallas or pallas:<blocks> (checked when parsed, not at compile)."""
-    if text in ("auto", "xla", "cudnn"):
-        return text
-    if is_pallas(text):
-        try:
-            pallas_blocks(text)
-        except ValueError as e:
-            raise argparse.ArgumentTypeError(str(e)) from None
-        return text
-    raise argparse.ArgumentTypeError(f"{text!r}: expected auto, xla, cudnn, pallas or pallas:<blocks>")
+    """--context-attention: auto, xla, pallas or pallas:<blocks> (checked when parsed, not at compile)."""
+    try:
+        return check_context_attention(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def main(argv=None):
@@ -286,9 +268,6 @@ def main(argv=None):
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     p.add_argument("--context", type=int, default=256, help="visible tokens of the query (2048 in the paper)")
     p.add_argument("--chunk", type=int, default=35)
-    p.add_argument("--unroll-layers", action="store_true",
-                   help="python loop over layers instead of lax.scan (tests whether scan's per-layer weight "
-                        "slices are copied in the bandwidth-bound cached steps)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--num-bins", type=int, default=32)
     p.add_argument("--tau", type=float, default=0.9)
@@ -297,18 +276,6 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--attention", default=None, choices=[None, "xla", "cudnn"],
                    help="full-forward attention (default: cudnn on GPU in bf16, else xla)")
-    p.add_argument("--projections", default="fused", choices=["fused", "stacked"],
-                   help="fused: q/k/v and gate/up as one GEMM each (model.fuse_projections: 4 GEMMs per layer, "
-                        "what Policy decodes with); stacked: the training layout (7)")
-    p.add_argument("--fused-projections", action="store_const", const="fused", dest="projections",
-                   help="same as --projections fused")
-    p.add_argument("--cached-layers", default="unrolled", choices=["unrolled", "scan"],
-                   help="layer loop of the cached steps (the full forward follows --unroll-layers)")
-    p.add_argument("--pad-rows", type=int, default=8,
-                   help="round every forward's token count up to this multiple (1: no padding)")
-    p.add_argument("--triton-gemm", action="store_true",
-                   help="compile the decode programs with XLA's Triton GEMMs (default: cuBLAS, "
-                        "inference.decode.DECODE_COMPILER_OPTIONS)")
     p.add_argument("--fixed-k", default=None, metavar="K,K,...",
                    help="tokens per step of the fixed-evaluation programs (default: chunk, chunk/2, 7, 1)")
     p.add_argument("--profile", default=None, metavar="DIR",
@@ -316,14 +283,8 @@ def main(argv=None):
                         "kernel-time summary (kind=profile)")
     p.add_argument("--context-attention", default="auto", type=_context_attention,
                    help="attention of the cached steps (35 queries x context keys): auto (Policy's default: "
-                        "decode.cached_step_attention), xla, cudnn, or (in place only) pallas[:block_k x splits "
-                        "x warps x stages], e.g. pallas:64x2x4x2")
-    p.add_argument("--cached-attention", default="in_place", choices=list(CACHED_ATTENTION),
-                   help="two_part: cached steps attend to the read-only context cache and their own keys; "
-                        "in_place: they write their K/V into the cache and attend over it at once")
-    p.add_argument("--last-layer", default="all", choices=["rows", "all"],
-                   help="all: full forwards run every layer on every row, then take the targets; rows: the "
-                        "last layer's attention output and MLP on the target rows only (last_layer_rows)")
+                        "backbone.cached_step_attention), xla, or pallas[:block_k x splits x warps x stages], "
+                        "e.g. pallas:64x2x4x2")
     p.add_argument("--evals", default="35,5.14,1.73", help="evaluation counts to report latency at")
     p.add_argument("--matmul-tflops", type=float, default=None, help="skip measuring the matmul rate")
     p.add_argument("--bandwidth-gbs", type=float, default=None, help="skip measuring the bandwidth")

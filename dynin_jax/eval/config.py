@@ -253,7 +253,7 @@ def validate(cfg: EvalConfig) -> None:
         if used:
             raise ValueError(f"--{used[0]} applies to a checkpoint policy, not --policy {cfg.policy}")
     if cfg.decode is not None:
-        from dynin_jax.inference.decode import ACTION_PRESETS
+        from dynin_jax.inference.decode_settings import ACTION_PRESETS
         if cfg.decode not in ACTION_PRESETS:
             raise ValueError(f"--decode must be one of {sorted(ACTION_PRESETS)}, got {cfg.decode!r}"
                              f"{_closest(cfg.decode, ACTION_PRESETS)}")

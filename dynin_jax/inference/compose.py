@@ -29,7 +29,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dynin_jax.inference.decode import ActionController, Backbone, DecodeSettings, Decoder, SpanOutput, make_decoder
+from dynin_jax.inference.backbone import Backbone
+from dynin_jax.inference.decode import ActionController, Decoder, SpanOutput, make_decoder
+from dynin_jax.inference.decode_settings import DecodeSettings
 from dynin_jax.inference.layouts import DecodeLayout, build_query, joint_layout, single_layout
 from dynin_jax.inference.rerank import RerankResult, RerankSettings, make_reranker
 from dynin_jax.objectives import LayoutConfig

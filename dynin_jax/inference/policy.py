@@ -30,9 +30,9 @@ import jax
 import numpy as np
 
 from dynin_jax import model as model_lib
+from dynin_jax.inference.backbone import Backbone, fused_decode_params, is_fused_params, model_backbone
 from dynin_jax.inference.compose import DEFAULT_COMPOSITION, Composer, QueryInputs
-from dynin_jax.inference.decode import (Backbone, DecodeSettings, fused_decode_params, is_fused_params,
-                                         model_backbone)
+from dynin_jax.inference.decode_settings import DecodeSettings
 from dynin_jax.inference.layouts import instruction_span, metadata_span
 from dynin_jax.inference.metrics import chunk_metrics
 from dynin_jax.inference.rerank import RerankSettings
@@ -42,6 +42,7 @@ from dynin_jax.tokenizers.action import ActionStats, detokenize_with_stats
 from dynin_jax.tokenizers.sensor import SensorSpec, tokenize_sensor
 from dynin_jax.tokenizers.text import load_text_tokenizer
 from dynin_jax.tokenizers.vision import ColorGridTokenizer
+from dynin_jax.tokenizers.vision.checkpoint_io import CheckpointVisionTokenizer
 from dynin_jax.tokens import TokenSpace
 
 
@@ -67,7 +68,6 @@ def make_vision_tokenizer(name: str, spec, space: TokenSpace) -> VisionTokenizer
     """A registered name, or a trained tokenizer checkpoint directory (`data.vision_tokenizer=PATH`).
     spec: the PolicySpec (or a training config) the tokenizer was trained with."""
     if name not in VISION_TOKENIZERS and os.path.isdir(name):
-        from dynin_jax.tokenizers.vision.checkpoint_io import CheckpointVisionTokenizer
         return CheckpointVisionTokenizer(name, space)
     if name not in VISION_TOKENIZERS:
         close = difflib.get_close_matches(name, list(VISION_TOKENIZERS), n=1)
@@ -108,13 +108,12 @@ class Policy:
                  fused_projections: bool = True, sensor_specs: Mapping[str, SensorSpec] | None = None):
         if backbone is None:
             # decode with q/k/v and gate/up as one GEMM each: at a few rows per step fewer, wider GEMMs
-            # read the weights faster (8b step 9.4 -> 7.6 ms on an H100, benchmarks/RESULTS.md); one copy
-            # of the weights is kept, in that layout. Already-fused params (another Policy's) pass through.
+            # read the weights faster; one copy of the weights is kept, in that layout. Already-fused
+            # params (another Policy's) pass through.
             if fused_projections and not is_fused_params(params):
                 params = jax.jit(fused_decode_params)(params)
-            # cached steps (model_backbone's defaults: K/V written into the cache in place) attend with the
-            # Pallas cache kernel on a GPU and XLA's softmax elsewhere, whatever the full forward's kernel
-            # (`decode.cached_step_attention`; cuDNN was slower for a few query rows over a long cache)
+            # cached steps attend with the Pallas cache kernel on a GPU and XLA's softmax elsewhere, whatever
+            # the full forward's kernel (`backbone.cached_step_attention`)
             backbone = model_backbone(graphdef, fused_projections=is_fused_params(params))
         spec = PolicySpec.of(spec)
         self.params, self.graphdef, self.space, self.spec = params, graphdef, space, spec

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dynin_jax.inference.decode import Backbone
+from dynin_jax.inference.backbone import Backbone
 from dynin_jax.inference.layouts import DecodeLayout
 
 _LOG_FLOOR = 1e-30

@@ -524,7 +524,7 @@ class Recipe:
         the threshold of BL presets)."""
         import dataclasses
 
-        from dynin_jax.inference.decode import DecodeSettings
+        from dynin_jax.inference.decode_settings import DecodeSettings
         from dynin_jax.inference.policy import ExecutionSettings, Policy
         e = self.cfg["evaluate"]
         p = self.base_policy(s.get("checkpoint"))

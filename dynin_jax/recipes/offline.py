@@ -65,7 +65,7 @@ def action_metrics(policy, samples: list[Sample], *, compositions, decodes, no_c
                    seed: int = 0) -> dict[str, dict[str, float]]:
     """{'<composition>__<decode>[__cachenone]': metrics} over the samples."""
     from dynin_jax.inference.compose import Composer, QueryInputs
-    from dynin_jax.inference.decode import DecodeSettings
+    from dynin_jax.inference.decode_settings import DecodeSettings
     from dynin_jax.inference.fidelity import action_fidelity
     from dynin_jax.tokenizers.action import bins_to_normalized, normalize_with_stats, tokenize_with_stats
 
@@ -111,7 +111,8 @@ def action_metrics(policy, samples: list[Sample], *, compositions, decodes, no_c
 
 def image_metrics(policy, samples: list[Sample], decode_images, *, batch: int, seed: int = 0) -> dict:
     """World-model and goal predictions decoded to pixels, against the demo frames."""
-    from dynin_jax.inference.decode import DecodeSettings, make_decoder
+    from dynin_jax.inference.decode import make_decoder
+    from dynin_jax.inference.decode_settings import DecodeSettings
     from dynin_jax.inference.layouts import build_query, single_layout
     from dynin_jax.tokenizers.action import tokenize_with_stats
 

@@ -24,8 +24,8 @@ from dynin_jax.envs.mjx_libero.env import INIT_MODES
 from dynin_jax.envs.mjx_libero.scene import CAMERAS
 from dynin_jax.envs.mjx_libero.tasks import get_task
 from dynin_jax.inference.compose import COMPOSITIONS
-from dynin_jax.inference.decode import CACHE_MODES
 from dynin_jax.inference.controller import TRACE_DTYPES
+from dynin_jax.inference.decode_settings import CACHE_MODES
 from dynin_jax.rl.ppo import PPOConfig
 from dynin_jax.rl.rollout import RewardConfig
 

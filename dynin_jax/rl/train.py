@@ -21,7 +21,7 @@ from typing import Any, Mapping
 import jax
 import numpy as np
 
-from dynin_jax.inference.decode import DecodeSettings, SpanSchedule
+from dynin_jax.inference.decode_settings import DecodeSettings, SpanSchedule
 from dynin_jax.inference.policy import ExecutionSettings, Policy
 from dynin_jax.rl import config as config_lib
 from dynin_jax.inference import controller as ctl

@@ -1,7 +1,7 @@
-"""Cached steps that write their own K/V into the cache before attending (`forward_into_cache`,
-`model_backbone(cached_attention="in_place")`): one softmax over the whole cache must give the full
-forward's rows (stale values in the written rows do not leak), leave every other row as it was, and
-decode the same tokens as the two-part attention over a read-only cache."""
+"""Cached steps that write their own K/V into the cache before attending (`forward_into_cache`, what
+`model_backbone`'s cached steps run): one softmax over the whole cache must give the full forward's rows
+(stale values in the written rows do not leak), leave every other row as it was, and decode the same
+tokens as the two-part attention over a read-only cache."""
 
 import dataclasses
 
@@ -12,10 +12,10 @@ import pytest
 
 from dynin_jax import model as model_lib
 from dynin_jax.inference import DecodeSettings, fused_decode_params, make_decoder, model_backbone
-from dynin_jax.inference.decode import GPU_CACHE_KERNEL, cached_step_attention
+from dynin_jax.inference.backbone import GPU_CACHE_KERNEL, cached_step_attention
 from dynin_jax.model.transformer import row_runs
 
-from inference_fakes import NUM_BINS, PO_GOAL, SPACE, po_goal_query
+from inference_fakes import NUM_BINS, PO_GOAL, SPACE, model_reference_backbone, po_goal_query
 
 CFG = model_lib.ModelConfig.tiny(SPACE.total, init_std=0.15)
 
@@ -62,10 +62,10 @@ def test_in_place_step_equals_the_full_forward(model, scan, fused, impl):
     np.testing.assert_allclose(h, two_part, atol=2e-5)
 
 
-def _decode_alike(graphdef, params, tokens, settings, key, backbone_a: dict, backbone_b: dict):
-    """Decode the same query with two model_backbone settings; both must commit the same tokens."""
-    a, b = (make_decoder(model_backbone(graphdef, **kw), PO_GOAL, SPACE, settings, num_bins=NUM_BINS)(
-        params, tokens, key) for kw in (backbone_a, backbone_b))
+def _decode_alike(params, tokens, settings, key, backbone_a, backbone_b):
+    """Decode the same query on two backbones; both must commit the same tokens."""
+    a, b = (make_decoder(bb, PO_GOAL, SPACE, settings, num_bins=NUM_BINS)(params, tokens, key)
+            for bb in (backbone_a, backbone_b))
     np.testing.assert_array_equal(b.tokens, a.tokens)
     np.testing.assert_array_equal(b.evals, a.evals)
     np.testing.assert_allclose(b.spans["action"].confidence, a.spans["action"].confidence, atol=1e-5)
@@ -74,17 +74,16 @@ def _decode_alike(graphdef, params, tokens, settings, key, backbone_a: dict, bac
 @pytest.mark.parametrize("preset,refresh", [("bl7", False), ("base", False), ("bl7", True)])
 def test_in_place_decoder_commits_the_same_tokens(model, preset, refresh):
     graphdef, params = model
-    for mode in ("two_part", "in_place"):
-        assert (model_backbone(graphdef, cached_attention=mode).forward_into_cache is not None) == (mode == "in_place")
     settings = DecodeSettings.preset(preset).replace(refresh_blocks=refresh)
-    _decode_alike(graphdef, params, po_goal_query(3, seed=8), settings, jax.random.key(4),
-                  {"cached_attention": "two_part"}, {"cached_attention": "in_place"})
+    _decode_alike(params, po_goal_query(3, seed=8), settings, jax.random.key(4),
+                  model_reference_backbone(graphdef, two_part=True), model_backbone(graphdef))
 
 
 def test_pallas_cache_kernel_decodes_the_same_tokens(model):
     graphdef, params = model
-    _decode_alike(graphdef, params, po_goal_query(2, seed=11), DecodeSettings.preset("bl7"), jax.random.key(5),
-                  {"context_attention_impl": "xla"}, {"context_attention_impl": "pallas:16x2"})
+    _decode_alike(params, po_goal_query(2, seed=11), DecodeSettings.preset("bl7"), jax.random.key(5),
+                  model_backbone(graphdef, context_attention_impl="xla"),
+                  model_backbone(graphdef, context_attention_impl="pallas:16x2"))
 
 
 def test_bad_rows_and_modes_are_named(model):
@@ -102,17 +101,16 @@ def test_bad_rows_and_modes_are_named(model):
                                      attention_impl="triton")
     with pytest.raises(ValueError, match="attention_impl='pallas' must be 'xla' or 'cudnn'$"):
         model_lib.forward_with_context(graphdef, params, tokens[:, act], kv, positions=act, attention_impl="pallas")
-    with pytest.raises(ValueError, match="cached_attention='inplace' must be one of \\('two_part', 'in_place'\\)"):
-        model_backbone(graphdef, cached_attention="inplace")
+    for bad, msg in (("cudnn", "expected auto, xla, pallas or pallas:<blocks>"), ("pallas:0x2", "expected 'block_k")):
+        with pytest.raises(ValueError, match=msg):
+            model_backbone(graphdef, context_attention_impl=bad)
 
 
-def test_auto_picks_the_pallas_kernel_only_for_in_place_steps_on_a_gpu():
-    assert cached_step_attention("auto", 128, True, backend="gpu") == GPU_CACHE_KERNEL
-    assert cached_step_attention("auto", 128, False, backend="gpu") == "xla"  # two-part softmax: no kernel
-    assert cached_step_attention("auto", 96, True, backend="gpu") == "xla"  # the kernel needs a power of two
-    assert cached_step_attention("auto", 128, True, backend="cpu") == "xla"  # would only be interpreted
-    assert cached_step_attention("cudnn", 128, True, backend="gpu") == "cudnn"
-    assert cached_step_attention(None, 128, True, backend="gpu") is None
+def test_auto_picks_the_pallas_kernel_only_on_a_gpu():
+    assert cached_step_attention("auto", 128, backend="gpu") == GPU_CACHE_KERNEL
+    assert cached_step_attention("auto", 96, backend="gpu") == "xla"  # the kernel needs a power of two
+    assert cached_step_attention("auto", 128, backend="cpu") == "xla"  # would only be interpreted
+    assert cached_step_attention("pallas:32x2", 128, backend="gpu") == "pallas:32x2"
 
 
 def test_benchmark_flag_checks_the_tiling_when_parsed():
@@ -120,6 +118,6 @@ def test_benchmark_flag_checks_the_tiling_when_parsed():
     from benchmarks.decode_latency import _context_attention
     assert [_context_attention(t) for t in ("auto", "xla", "pallas", "pallas:64x8")] == \
         ["auto", "xla", "pallas", "pallas:64x8"]
-    for bad, msg in (("pallas:0x2", "expected 'block_k"), ("triton", "expected auto, xla, cudnn")):
+    for bad, msg in (("pallas:0x2", "expected 'block_k"), ("triton", "expected auto, xla, pallas")):
         with pytest.raises(argparse.ArgumentTypeError, match=msg):
             _context_attention(bad)

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dynin_jax import model as model_lib
 from dynin_jax.inference import Backbone, build_query, single_layout
 from dynin_jax.inference.layouts import instruction_span
 from dynin_jax.objectives import LayoutConfig
@@ -78,3 +79,21 @@ class RecordingBackbone:
 
     def calls_starting_with(self, token_id: int) -> list[np.ndarray]:
         return [c for c in self.calls if int(c[0, 0]) == token_id]
+
+
+def model_reference_backbone(graphdef, *, two_part: bool = False) -> Backbone:
+    """The plain model as a Backbone, a reference for `model_backbone`: no row padding, XLA attention.
+    two_part: cached steps attend to the read-only cache and to their own keys in two softmax parts
+    (`model.forward_with_context`; the cache comes back unchanged) instead of writing their K/V into it."""
+    def forward_into_cache(p, t, pos, c):
+        pos = np.asarray(pos)
+        if two_part:
+            return model_lib.forward_with_context(graphdef, p, t, c, positions=jnp.asarray(pos),
+                                                  attention_impl="xla")[0], c
+        return model_lib.forward_into_cache(graphdef, p, t, c, positions=jnp.asarray(pos), rows=pos,
+                                            attention_impl="xla")
+
+    return Backbone(forward=lambda p, t: model_lib.final_hidden(graphdef, p, t),
+                    head=lambda p, h, lo, hi: model_lib.project_logits(p, h, lo, hi),
+                    forward_kv=lambda p, t: model_lib.forward_with_kv(graphdef, p, t),
+                    forward_into_cache=forward_into_cache)

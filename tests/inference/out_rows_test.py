@@ -1,7 +1,7 @@
-"""A forward that returns hidden states for a few rows only (`forward_with_kv(out_rows=)`, the decode
-backbone's `rows=`) skips the last layer's output projection and MLP on every other row. It must give
-exactly those rows of the full forward, and the same K/V, scanned or unrolled, with padding masks, in
-both weight layouts; decoders built on it commit the same tokens."""
+"""A forward that returns hidden states for a few rows only (`forward_with_kv(out_rows=)`) skips the last
+layer's output projection and MLP on every other row. It must give exactly those rows of the full
+forward, and the same K/V, scanned or unrolled, with padding masks, in both weight layouts. Backbones
+whose forward has no row restriction (fakes, `model_backbone`) are sliced by `Backbone.hidden_at`."""
 
 import dataclasses
 
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from dynin_jax import model as model_lib
-from dynin_jax.inference import DecodeSettings, fused_decode_params, make_decoder, model_backbone
-from dynin_jax.inference.decode import Backbone
+from dynin_jax.inference import fused_decode_params
+from dynin_jax.inference.backbone import Backbone
 
-from inference_fakes import NUM_BINS, PO_GOAL, SPACE, po_goal_query
+from inference_fakes import PO_GOAL, SPACE, po_goal_query
 
 CFG = model_lib.ModelConfig.tiny(SPACE.total, init_std=0.15)
 
@@ -47,37 +47,6 @@ def test_out_rows_equal_the_full_forwards_rows(model, scan, fused):
     np.testing.assert_allclose(h, want_h[:, rows], atol=2e-5)
     np.testing.assert_allclose(kv.k, want_kv.k, atol=1e-6)
     np.testing.assert_allclose(kv.v, want_kv.v, atol=1e-6)
-
-
-def test_backbone_rows_and_their_padding(model):
-    graphdef, params = model
-    tokens = jnp.asarray(po_goal_query(2, seed=5))
-    tgt = PO_GOAL.target_positions()
-    assert tgt.size % 8 and PO_GOAL.length % 8  # 35 rows of 86: the row set is padded with pad rows
-    for pad in (1, 8):
-        bb = model_backbone(graphdef, pad_rows=pad, last_layer_rows=True)
-        full_h, full_kv = jax.jit(bb.forward_kv)(params, tokens)
-        h = jax.jit(lambda p, t: bb.forward(p, t, rows=tgt))(params, tokens)
-        h_kv, kv = jax.jit(lambda p, t: bb.forward_kv(p, t, rows=tgt))(params, tokens)
-        np.testing.assert_allclose(h, full_h[:, tgt], atol=2e-5, err_msg=f"pad {pad}")
-        np.testing.assert_allclose(h_kv, full_h[:, tgt], atol=2e-5)
-        np.testing.assert_allclose(kv.k, full_kv.k, atol=1e-6)
-        np.testing.assert_allclose(bb.hidden_at(params, tokens, tgt), h, atol=2e-5)
-
-
-@pytest.mark.parametrize("cache", ["prefix", "none"])
-def test_decoders_on_row_forwards_commit_the_same_tokens(model, cache):
-    graphdef, params = model
-    tokens = po_goal_query(3, seed=6)
-    rows_bb = model_backbone(graphdef, last_layer_rows=True)
-    assert rows_bb.takes_rows and not model_backbone(graphdef).takes_rows
-    full_bb = dataclasses.replace(rows_bb, takes_rows=False)  # forward() of every row, then the target rows
-    settings = DecodeSettings.preset("bl7").replace(cache=cache)
-    out = [make_decoder(bb, PO_GOAL, SPACE, settings, num_bins=NUM_BINS)(params, tokens, jax.random.key(2))
-           for bb in (rows_bb, full_bb)]
-    np.testing.assert_array_equal(out[0].tokens, out[1].tokens)
-    np.testing.assert_array_equal(out[0].evals, out[1].evals)
-    np.testing.assert_allclose(out[0].spans["action"].confidence, out[1].spans["action"].confidence, atol=1e-5)
 
 
 def test_fakes_without_rows_are_sliced_by_hidden_at():

@@ -21,8 +21,7 @@ import pytest
 
 from dynin_jax import model as model_lib
 from dynin_jax.data.synthetic import generate_dataset
-from dynin_jax.inference import DecodeSettings
-from dynin_jax.inference.decode import SpanSchedule
+from dynin_jax.inference import DecodeSettings, SpanSchedule
 from dynin_jax.inference.policy import Policy
 from dynin_jax.objectives import Objective, serialize, target_vocab_range
 from dynin_jax.recipes.libero import load_config
