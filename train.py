@@ -21,7 +21,7 @@ if __name__ == "__main__":
 import jax
 from absl import app, flags
 
-from dynin_jax.config_variants import ConfigError, check_choice, cli_error, load_config_file, set_override
+from dynin_jax.io.config import ConfigError, check_choice, cli_error, load_config_file, set_override
 from dynin_jax.rl import config as rl_config
 from dynin_jax.rl.train import run as run_rl
 from dynin_jax.tokenizers.vision import lfq_train_config

@@ -82,7 +82,7 @@ def stage_create(args) -> dict:
     import numpy as np
 
     from dynin_jax import model as model_lib
-    from dynin_jax.train.checkpoint import Checkpointer
+    from dynin_jax.io.checkpoint import Checkpointer
 
     cfg, space = _model_config(args)
     base = _rss_gb()

@@ -43,7 +43,7 @@ def random_policy_checkpoint(directory: str, preset: str, image_size: int, patch
     from dynin_jax.data.samples import compute_action_stats
     from dynin_jax.data.synthetic import generate_dataset
     from dynin_jax.train import config as config_lib
-    from dynin_jax.train.checkpoint import save_weights
+    from dynin_jax.io.checkpoint import save_weights
 
     root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
     spec = importlib.util.spec_from_file_location("_stage1", os.path.join(root, "configs", "stage1_oxe.py"))

@@ -40,7 +40,7 @@ import os
 
 import ml_collections
 
-from dynin_jax.config_variants import check_choice, parse_variants
+from dynin_jax.io.config import check_choice, parse_variants
 
 EXPOSURE = {"po": 0.65, "wm": 0.20, "tu": 0.05, "gp": 0.10}
 LAMBDAS = {"po": 1.0, "wm": 1.0, "tu": 1.0, "gp": 1.0}

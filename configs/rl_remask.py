@@ -23,7 +23,7 @@ import os
 
 import ml_collections
 
-from dynin_jax.config_variants import parse_variants
+from dynin_jax.io.config import parse_variants
 
 SUITES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal", "long": "libero_10"}
 

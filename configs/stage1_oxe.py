@@ -22,7 +22,7 @@ schedule, 5.8k updates, lambda = (PO 1, WM 0.2, TU 0.05, GP 0.2).
 
 import ml_collections
 
-from dynin_jax.config_variants import check_choice, parse_variants
+from dynin_jax.io.config import check_choice, parse_variants
 
 
 def get_config(arg: str = ""):

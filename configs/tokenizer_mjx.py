@@ -17,7 +17,7 @@ dynin_jax/tokenizers/vision/checkpoint_io.py).
 
 import ml_collections
 
-from dynin_jax.config_variants import parse_variants
+from dynin_jax.io.config import parse_variants
 
 
 def get_config(arg: str = ""):

@@ -12,22 +12,22 @@ import pytest
 
 import train
 from dynin_jax import model as model_lib
-from dynin_jax.config_variants import (ConfigError, check_range, check_type, load_config_file, parse_variants,
-                                      set_override)
 from dynin_jax.convert import to_torch
 from dynin_jax.data.samples import compute_action_stats
 from dynin_jax.data.synthetic import generate_dataset
 from dynin_jax.envs.mjx_libero import experts, visualize
 from dynin_jax.envs.mjx_libero import generate_init_states as init_states
 from dynin_jax.eval import cli as eval_cli
+from dynin_jax.io import checkpoint
+from dynin_jax.io.checkpoint import save_weights
+from dynin_jax.io.config import (ConfigError, check_range, check_type, load_config_file, parse_variants,
+                                 set_override)
 from dynin_jax.recipes import collect_demos as collect
 from dynin_jax.recipes import libero
 from dynin_jax.recipes.checks import PipelineSection, check_recipe_config
 from dynin_jax.rl import config as rl_config
 from dynin_jax.tokenizers.vision import sim_frames
 from dynin_jax.train import config as config_lib
-from dynin_jax.train import checkpoint
-from dynin_jax.train.checkpoint import save_weights
 from dynin_jax.train.data_feed import PIPELINE_DEFAULTS
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")

@@ -34,8 +34,8 @@ import jax
 import numpy as np
 
 from dynin_jax.convert import hf_config, keymap, orbax_io, rows, weights_io
-from dynin_jax.config_variants import error_line
 from dynin_jax.convert.errors import ConversionError
+from dynin_jax.io.config import error_line
 from dynin_jax.model.config import DTYPES, PRESETS, ModelConfig
 from dynin_jax.model.layers import LAYER_PARAMS
 from dynin_jax.tokens import TokenSpace

@@ -2,7 +2,7 @@
 imported checkpoint (items `params` + `meta`) that `Trainer.load_weights` / `run.init_weights_from`
 restores.
 
-The checkpoint format is the trainer's (`dynin_jax.train.checkpoint`): `<dir>/<step>/{params,
+The checkpoint format is `dynin_jax.io.checkpoint`'s (what the trainers write): `<dir>/<step>/{params,
 opt_state, meta}`. Only `params` and `meta` are read; `opt_state` is never touched.
 
 `ParamReader.chunks(path)` yields a leaf in pieces aligned to its storage chunks, read through
@@ -16,7 +16,7 @@ restored through Orbax's partial restore instead: same values, one leaf of memor
 next one is built, so host memory holds one leaf, not the model.
 
 Integrity: `ParamReader` checks every file of `params` and `meta` against the step's
-`checksums.json` before reading (`dynin_jax.train.checkpoint.verify_step`), so a damaged step is
+`checksums.json` before reading (`dynin_jax.io.checkpoint.verify_step`), so a damaged step is
 refused with one error naming the step, the files and the arrays; `write_checkpoint` writes one.
 """
 
@@ -37,11 +37,11 @@ import tensorstore as ts
 
 from dynin_jax import model as model_lib
 from dynin_jax.convert.errors import ConversionError
+from dynin_jax.io import checksums
+from dynin_jax.io.checkpoint import Checkpointer, quiet_orbax, resolve_weights_path, verify_step
+from dynin_jax.io.checksums import chunk_regions
 from dynin_jax.model.config import ModelConfig
 from dynin_jax.tokens import TokenSpace
-from dynin_jax.train import checksums
-from dynin_jax.train.checkpoint import Checkpointer, quiet_orbax, resolve_weights_path, verify_step
-from dynin_jax.train.checksums import chunk_regions
 
 _TMP_SUFFIX = ".orbax-checkpoint-tmp"  # Orbax's name for a step directory still being written
 # Storage chunk cap of imported leaves (Orbax's own is 2 GiB). The import writes one chunk at a time,

@@ -3,7 +3,7 @@
     python -m dynin_jax.convert.to_torch runs/tiny/checkpoints hf/tiny --dtype fp32
     python -m dynin_jax.convert.to_torch runs/stage1/checkpoints hf/stage1 --step 21800 --shard-size 5GB
 
-Output (written to `OUT_DIR.tmp-<pid>` and renamed when complete):
+Output (written to a temporary directory beside it, `.OUT_DIR.tmp-<pid>-<random>`, and renamed when complete):
   config.json                      LLaDA fields + `dynin_jax` section (token space, model config)
   model-0000k-of-0000n.safetensors upstream keys, [out, in] layout, untied head
   model.safetensors.index.json     metadata.total_size + weight_map
@@ -31,8 +31,9 @@ import ml_dtypes
 import numpy as np
 
 from dynin_jax.convert import hf_config, keymap, orbax_io, weights_io
-from dynin_jax.config_variants import error_line
 from dynin_jax.convert.errors import ConversionError
+from dynin_jax.io.config import error_line
+from dynin_jax.io.files import atomic_dir
 
 log = logging.getLogger("dynin_jax.convert")
 EXPORT_DTYPES = {"bf16": np.dtype(ml_dtypes.bfloat16), "fp32": np.dtype(np.float32)}
@@ -101,27 +102,23 @@ def export_checkpoint(ckpt: str, out_dir: str, *, dtype: str = "bf16", shard_siz
 
     specs = keymap.tensor_specs(cfg)
     np_dtype = EXPORT_DTYPES[dtype]
-    tmp = f"{out_dir}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    writer = weights_io.ShardedSafetensorsWriter(tmp, [(s.key, s.shape, np_dtype) for s in specs], max_bytes)
-    try:
-        stream_tensors(reader, specs, writer)
-        index = writer.close()
-        extra = {"source_checkpoint": where, "step": int(step)}
-        _write_json(tmp, "config.json", hf_config.llada_config(
-            cfg, space, torch_dtype=hf_config.TORCH_DTYPES[dtype], extra=extra))
-        _write_json(tmp, "token_space.json", space.to_dict())
-        _write_json(tmp, "action_stats.json", meta.get("action_stats") or {})
-        _write_json(tmp, "train_config.json", meta.get("config") or {})
-        _write_json(tmp, "metadata.json", {"global_step": int(step)})
-        for src, name in tokenizer:
-            shutil.copyfile(src, os.path.join(tmp, name))
-        _replace_dir(tmp, out_dir)
-    except BaseException:
-        writer.abort()
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with atomic_dir(out_dir) as tmp:  # a failed export leaves no directory and an earlier one in place
+        writer = weights_io.ShardedSafetensorsWriter(tmp, [(s.key, s.shape, np_dtype) for s in specs], max_bytes)
+        try:
+            stream_tensors(reader, specs, writer)
+            index = writer.close()
+            extra = {"source_checkpoint": where, "step": int(step)}
+            _write_json(tmp, "config.json", hf_config.llada_config(
+                cfg, space, torch_dtype=hf_config.TORCH_DTYPES[dtype], extra=extra))
+            _write_json(tmp, "token_space.json", space.to_dict())
+            _write_json(tmp, "action_stats.json", meta.get("action_stats") or {})
+            _write_json(tmp, "train_config.json", meta.get("config") or {})
+            _write_json(tmp, "metadata.json", {"global_step": int(step)})
+            for src, name in tokenizer:
+                shutil.copyfile(src, os.path.join(tmp, name))
+        except BaseException:
+            writer.abort()
+            raise
     big = [s.key for s in specs if int(np.prod(s.shape)) * np_dtype.itemsize > max_bytes]
     if big:
         log.warning("%d tensor(s) exceed the shard size %d bytes and got a shard each: %s", len(big),
@@ -129,16 +126,6 @@ def export_checkpoint(ckpt: str, out_dir: str, *, dtype: str = "bf16", shard_siz
     return {"out_dir": out_dir, "checkpoint": where, "step": int(step), "dtype": dtype,
             "num_tensors": len(specs), "num_shards": len(writer.files),
             "total_size": index["metadata"]["total_size"], "tokenizer": [name for _, name in tokenizer]}
-
-
-def _replace_dir(tmp: str, out_dir: str) -> None:
-    old = None
-    if os.path.exists(out_dir):
-        old = f"{out_dir}.old-{os.getpid()}"
-        os.rename(out_dir, old)
-    os.rename(tmp, out_dir)
-    if old:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def build_parser() -> argparse.ArgumentParser:

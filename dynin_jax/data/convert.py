@@ -15,7 +15,6 @@ them too). Bad arguments and bad input data end with one line `prog: error: ...`
 from __future__ import annotations
 
 import argparse
-import difflib
 import json
 import os
 import sys
@@ -27,6 +26,8 @@ from dynin_jax.data.rlds import RLDSDataset, RLDSError
 from dynin_jax.data.stats import compute_shard_dir_stats, write_stats
 from dynin_jax.data.tfrecord import SkipReport, TFRecordError
 from dynin_jax.data.transforms import REGISTRY_PATH, TransformError, load_registry, standardize
+from dynin_jax.io.files import atomic_json
+from dynin_jax.io.names import did_you_mean
 
 MANIFEST = "manifest.json"
 
@@ -56,19 +57,11 @@ def _shard_done(path: str, expected: int | None) -> dict | None:
             "transitions": sum(t - 1 for t in steps), "rlds_episodes": read}
 
 
-def _write_json(path: str, doc: dict) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=1)
-    os.replace(tmp, path)
-
-
 def source_spec(source: str, registry: str = REGISTRY_PATH):
     """The registry entry of `source` (ConvertError with a 'did you mean' for unknown or 7-D-less ones)."""
     specs = load_registry(registry)
     if source not in specs:
-        close = difflib.get_close_matches(source, list(specs), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else f" ({len(specs)} sources; see {registry})"
+        hint = did_you_mean(source, specs, cutoff=0.6) or f" ({len(specs)} sources; see {registry})"
         raise ConvertError(f"--source {source!r} is not in the registry{hint}")
     spec = specs[source]
     if not spec.trainable:
@@ -110,15 +103,15 @@ def convert_source(rlds_dir: str, source: str, out_root: str, *, split: str = "t
                 continue
             shards.append(_convert_shard(ds, rlds_path, i, expected, target, spec, roles, keys, split, chunk_size,
                                          counts, skip, bar))
-            _write_json(os.path.join(out_dir, MANIFEST), _manifest(source, rlds_dir, split, spec, shards, counts,
-                                                                   skip, complete=False))
+            atomic_json(os.path.join(out_dir, MANIFEST), _manifest(source, rlds_dir, split, spec, shards, counts,
+                                                                   skip, complete=False), indent=1)
     finally:
         if bar is not None:
             bar.close()
     manifest = _manifest(source, rlds_dir, split, spec, shards, counts, skip, complete=True)
     if sum(s["episodes"] for s in shards):
         write_stats(out_dir, compute_shard_dir_stats(out_dir, source))
-    _write_json(os.path.join(out_dir, MANIFEST), manifest)
+    atomic_json(os.path.join(out_dir, MANIFEST), manifest, indent=1)
     return manifest
 
 

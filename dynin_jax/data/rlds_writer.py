@@ -7,7 +7,6 @@ Episodes are dicts {flat key: values}; values are encoded exactly as TFDS does (
 
 from __future__ import annotations
 
-import json
 import os
 import zlib
 from typing import Any, Mapping, Sequence
@@ -17,6 +16,7 @@ import numpy as np
 from dynin_jax.data.example_proto import Example
 from dynin_jax.data.rlds import FeatureSpec, parse_features
 from dynin_jax.data.tfrecord import write_records
+from dynin_jax.io.files import atomic_json
 
 _PREFIX = "tensorflow_datasets.core.features."
 
@@ -100,8 +100,5 @@ def write_rlds(directory: str, name: str, tree: dict, episodes: Sequence[Mapping
                         "shardLengths": [str(len(c)) for c in chunks],
                         "filepathTemplate": "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"}]}
     for fname, doc in (("features.json", tree), ("dataset_info.json", info)):
-        tmp = os.path.join(directory, fname + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(doc, f, indent=1)
-        os.replace(tmp, os.path.join(directory, fname))
+        atomic_json(os.path.join(directory, fname), doc, indent=1)
     return paths

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import bisect
 import dataclasses
-import difflib
 import json
 import os
 import sys
@@ -42,6 +41,7 @@ import numpy as np
 from dynin_jax.data.cli import fail
 from dynin_jax.data.shard_format import ShardError
 from dynin_jax.data.transforms import REGISTRY_PATH, TransformError, load_registry
+from dynin_jax.io.names import did_you_mean
 
 KINDS = ("transitions", "trajectories")
 KIND_OF_OBJECTIVE = {"po": "transitions", "wm": "transitions", "tu": "trajectories", "gp": "trajectories"}
@@ -467,9 +467,8 @@ def registry_sources(mixture_path: str, registry_path: str, kind: str) -> list[S
     steps = int(round(PAPER_STEPS_PER_TRAJECTORY)) + 1
     for name, weight in read_mixture(mixture_path).items():
         if name not in reg:
-            close = difflib.get_close_matches(name, list(reg), n=1)
             raise RotationError(f"mixture {mixture_path}: source {name!r} is not in the registry {registry_path}"
-                                + (f"; did you mean {close[0]!r}?" if close else ""))
+                                + did_you_mean(name, reg, cutoff=0.6))
         n = int(reg[name].train_episodes or 0)
         out.append(SourceIndex(name, weight, np.full(n, steps, np.int64), np.zeros(n, np.int32),
                                np.arange(n, dtype=np.int32)))

@@ -16,6 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from dynin_jax.data.mcap_shards import ShardReader, list_shards
+from dynin_jax.io.files import atomic_json
 from dynin_jax.tokenizers.action import ActionStats
 
 STATS_FILE = "stats.json"
@@ -58,12 +59,7 @@ def compute_shard_dir_stats(directory: str, source: str | None = None) -> dict:
 
 
 def write_stats(directory: str, stats: dict) -> str:
-    path = os.path.join(directory, STATS_FILE)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(stats, f, indent=1)
-    os.replace(tmp, path)
-    return path
+    return atomic_json(os.path.join(directory, STATS_FILE), stats, indent=1)
 
 
 def load_stats(directory: str) -> ActionStats:

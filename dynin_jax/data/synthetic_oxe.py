@@ -17,6 +17,7 @@ An Episode of T actions becomes T + 1 RLDS steps (the last observation carries a
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from typing import Sequence
 
@@ -27,6 +28,7 @@ from dynin_jax.data.episodes import Episode
 from dynin_jax.data.rlds_writer import episode_tree, image_leaf, tensor_leaf, text_leaf, write_rlds
 from dynin_jax.data.synthetic import generate_episode
 from dynin_jax.data.transforms import euler_to_quat_xyzw
+from dynin_jax.io.files import atomic_json
 
 FURNITURE = "furniture_bench_dataset_converted_externally_to_rlds"
 SYNTHETIC_SOURCES = ("fractal20220817_data", "kuka", "language_table", FURNITURE)
@@ -164,8 +166,6 @@ def ensure_synthetic_shards(shard_root: str, *, num_episodes: int, image_size: i
     into `shard_root/<source>/` (the same converter real OXE goes through), plus a `pipeline.json` that
     weights the four sources equally. Idempotent: a finished root (marker file with the same settings)
     is reused; an interrupted one resumes per shard."""
-    import json
-
     from dynin_jax.data.convert import convert_source
 
     settings = {"num_episodes": num_episodes, "image_size": image_size, "num_steps": num_steps, "seed": seed,
@@ -186,19 +186,11 @@ def ensure_synthetic_shards(shard_root: str, *, num_episodes: int, image_size: i
     for source, (directory, _) in made.items():
         convert_source(directory, source, shard_root, progress=progress)
     _write_options(options, sources)
-    tmp = marker + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(settings, f)
-    os.replace(tmp, marker)
+    atomic_json(marker, settings)
     return shard_root
 
 
 def _write_options(path: str, sources: Sequence[str]) -> None:
     """Equal weights for the generated formats (the Stage-1 weights are for real OXE sizes)."""
-    import json
-
     if not os.path.exists(path):
-        tmp = path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"mixture": {s: 1.0 for s in sources}}, f, indent=1)
-        os.replace(tmp, path)
+        atomic_json(path, {"mixture": {s: 1.0 for s in sources}}, indent=1)

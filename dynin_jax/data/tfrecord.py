@@ -21,6 +21,8 @@ from typing import BinaryIO, Iterable, Iterator
 
 import crc32c as _crc32c
 
+from dynin_jax.io.files import atomic_path
+
 MASK_DELTA = 0xA282EAD8
 HEADER = 12  # length (8) + length crc (4)
 _U32 = 0xFFFFFFFF
@@ -82,13 +84,11 @@ def encode_record(data: bytes) -> bytes:
 
 def write_records(path: str, records: Iterable[bytes]) -> int:
     """Write records atomically (temp name + rename); returns the number written."""
-    tmp = f"{path}.tmp-{os.getpid()}"
     n = 0
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         for r in records:
             f.write(encode_record(r))
             n += 1
-    os.replace(tmp, path)
     return n
 
 

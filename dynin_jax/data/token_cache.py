@@ -25,6 +25,7 @@ import numpy as np
 
 from dynin_jax.data import images as codec
 from dynin_jax.data.mcap_shards import ShardReader
+from dynin_jax.io.files import atomic_path
 
 
 def frame_key(image: np.ndarray) -> int:
@@ -88,10 +89,8 @@ def build_token_cache(shard_paths: Sequence[str], encode: Callable[[np.ndarray],
     order = np.argsort(k)
     info = {"frames": int(len(k)), "image_size": int(image_size), "role": role, "episodes": len(jobs),
             **(meta or {})}
-    os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
-    tmp = f"{out_path}.tmp-{os.getpid()}.npz"
-    np.savez(tmp, keys=k[order], tokens=t[order], meta=json.dumps(info))
-    os.replace(tmp, out_path)
+    with atomic_path(out_path, suffix=".npz") as tmp:  # np.savez names its file *.npz
+        np.savez(tmp, keys=k[order], tokens=t[order], meta=json.dumps(info))
     return info
 
 

@@ -24,7 +24,6 @@ Each source is one declarative entry of `data/oxe_registry.json` (reference oxe_
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 import os
 from typing import Any, Callable, Mapping
@@ -34,6 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from dynin_jax.data.episodes import Episode
 from dynin_jax.data.rlds import RawEpisode, decode_codepoints, sniff_image_format
+from dynin_jax.io.names import closest_name
 
 REGISTRY_PATH = os.path.join(os.path.dirname(__file__), "..", "..", "data", "oxe_registry.json")
 CAMERA_ROLES = ("primary", "secondary", "wrist")
@@ -157,9 +157,9 @@ class SourceSpec:
             raise TransformError(f"{where}: relabel={self.relabel!r}; expected null or 'state_delta'")
         for f in self.filters:
             if f not in FILTERS:
-                close = difflib.get_close_matches(f, FILTERS, n=1)
+                close = closest_name(f, FILTERS, cutoff=0.6)
                 raise TransformError(f"{where}: unknown filter {f!r}; expected one of {FILTERS}"
-                                     + (f" (did you mean {close[0]!r}?)" if close else ""))
+                                     + (f" (did you mean {close!r}?)" if close else ""))
         if self.action_space == "eef":
             width = 0
             for part in self.action:

@@ -10,7 +10,7 @@ import time
 
 from dynin_jax.envs.mjx_libero.render import RENDERERS
 from dynin_jax.eval.config import NUM_INIT_STATES, EvalConfig, check_source, read_json_list
-from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
+from dynin_jax.io.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
 
 EXAMPLES = """examples:
   python evaluate.py --env mjx_libero --policy expert --suites spatial --episodes 10 --out runs/eval_expert

@@ -12,7 +12,7 @@ import os
 import re
 from typing import Any
 
-from dynin_jax.config_variants import did_you_mean
+from dynin_jax.io.names import did_you_mean
 
 POLICIES = ("checkpoint", "expert", "random")
 SCHEDULES = ("base", "threshold", "cosine", "controller")
@@ -120,10 +120,6 @@ class Unit:
         return short_suite(self.suite)
 
 
-def _closest(name, options) -> str:
-    return did_you_mean(name, options, cutoff=0.5)
-
-
 def check_source(source: str | None, available, checkpoint: str) -> None:
     """--source against the action-statistics sources a checkpoint holds (`available`): needed when it holds
     several, and then one of them."""
@@ -135,7 +131,7 @@ def check_source(source: str | None, available, checkpoint: str) -> None:
         return
     if available and source not in available:
         raise ValueError(f"--source {source!r}: --checkpoint {checkpoint} has action statistics for "
-                         f"{', '.join(available)}{_closest(source, available)}")
+                         f"{', '.join(available)}{did_you_mean(source, available)}")
 
 
 def _tasks_module():
@@ -165,7 +161,7 @@ def resolve_suites(names) -> tuple:
         full = aliases.get(n, n)
         if full not in available:
             known = sorted(aliases) + list(available)
-            raise ValueError(f"--suites: unknown suite {n!r}; available: {', '.join(known)}{_closest(n, known)}")
+            raise ValueError(f"--suites: unknown suite {n!r}; available: {', '.join(known)}{did_you_mean(n, known)}")
         if full not in out:
             out.append(full)
     if not out:
@@ -206,7 +202,7 @@ def conditions(cfg: EvalConfig) -> list[Condition]:
     for t in cfg.instructions:
         if t not in tracks:
             raise ValueError(f"--instructions: unknown track {t!r}; available: {', '.join(tracks)}"
-                             f"{_closest(t, tracks)}")
+                             f"{did_you_mean(t, tracks)}")
     out = []
     for c in base:
         for t in cfg.instructions:
@@ -238,7 +234,7 @@ def validate(cfg: EvalConfig) -> None:
         raise ValueError(f"--env must be 'mjx_libero', got {cfg.env!r}")
     if cfg.policy not in POLICIES:
         raise ValueError(f"--policy must be one of {POLICIES[1:]} (or give --checkpoint), got {cfg.policy!r}"
-                         f"{_closest(cfg.policy, POLICIES)}")
+                         f"{did_you_mean(cfg.policy, POLICIES)}")
     if cfg.policy == "checkpoint":
         if not cfg.checkpoint:
             raise ValueError("give --checkpoint DIR, or --policy expert|random for a built-in policy")
@@ -256,11 +252,12 @@ def validate(cfg: EvalConfig) -> None:
         from dynin_jax.inference.decode_settings import ACTION_PRESETS
         if cfg.decode not in ACTION_PRESETS:
             raise ValueError(f"--decode must be one of {sorted(ACTION_PRESETS)}, got {cfg.decode!r}"
-                             f"{_closest(cfg.decode, ACTION_PRESETS)}")
+                             f"{did_you_mean(cfg.decode, ACTION_PRESETS)}")
         if cfg.schedule is not None or cfg.block is not None:
             raise ValueError("--decode PRESET sets the whole action schedule; drop --schedule/--block (or --decode)")
     if cfg.schedule is not None and cfg.schedule not in SCHEDULES:
-        raise ValueError(f"--schedule must be one of {SCHEDULES}, got {cfg.schedule!r}{_closest(cfg.schedule, SCHEDULES)}")
+        raise ValueError(f"--schedule must be one of {SCHEDULES}, got {cfg.schedule!r}"
+                         f"{did_you_mean(cfg.schedule, SCHEDULES)}")
     if "controller" in (cfg.schedule, cfg.decode) and not cfg.controller:
         raise ValueError("--schedule controller needs --controller CKPT (the trained remasking controller)")
     if cfg.controller and "controller" not in (cfg.schedule, cfg.decode):

@@ -12,29 +12,15 @@ import csv
 import io
 import json
 import os
-import tempfile
 
 import numpy as np
 
 from dynin_jax.eval.config import as_jsonable, short_suite
+from dynin_jax.io.files import atomic_write
 
 CSV_FIELDS = ("condition", "suite", "task", "name", "instruction", "successes", "episodes", "success",
               "mean_steps", "evals_per_chunk", "query_ms")
 STAT_KEYS = ("query_ms", "evals_per_chunk", "effective_tps", "ms_per_action", "tpf")
-
-
-def atomic_write(path: str, data: str | bytes) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def stats(values) -> dict | None:

@@ -26,6 +26,7 @@ from dynin_jax.eval import report
 from dynin_jax.eval.config import EvalConfig, Unit
 from dynin_jax.eval.lanes import RunSpec
 from dynin_jax.eval.workers import make_workers
+from dynin_jax.io.files import atomic_write
 
 
 class SetupError(ValueError):
@@ -213,7 +214,7 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
         res = dict(res)
         res["queries"] = {k: [float(x) for x in v] for k, v in (queries or {}).items()}
         res["fingerprint"] = fp
-        report.atomic_write(os.path.join(task_dir, unit.key + ".json"), json.dumps(config_lib.as_jsonable(res)) + "\n")
+        atomic_write(os.path.join(task_dir, unit.key + ".json"), json.dumps(config_lib.as_jsonable(res)) + "\n")
         results[unit.key] = res
         if on_unit_done is not None:
             on_unit_done(unit, res)

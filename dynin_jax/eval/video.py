@@ -5,10 +5,11 @@ Selection: the first N successes and the first N failures of a task in episode (
 
 from __future__ import annotations
 
-import os
 import warnings
 
 import numpy as np
+
+from dynin_jax.io.files import atomic_path
 
 INSTALL_HINT = "pip install 'imageio>=2.31,<3' 'imageio-ffmpeg>=0.5,<0.7'"
 
@@ -69,16 +70,14 @@ def write_mp4(path: str, frames, fps: int = 20, kind: str | None = None) -> str:
     frames = np.asarray(frames)
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
         raise ValueError(f"video frames must be uint8[T, H, W, 3] with T >= 1, got {frames.dtype}{list(frames.shape)}")
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = path[:-4] + ".partial.mp4"
-    if (kind or writer()) == "cv2":
-        _write_cv2(tmp, frames, fps)
-    else:
-        import imageio.v2 as imageio
-        with warnings.catch_warnings():  # ffmpeg runs by fork+exec: JAX's at-fork warning does not apply
-            warnings.filterwarnings("ignore", message="os.fork")
-            imageio.mimwrite(tmp, list(frames), fps=fps, codec="libx264", macro_block_size=1)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".mp4") as tmp:  # the writers pick the container by extension
+        if (kind or writer()) == "cv2":
+            _write_cv2(tmp, frames, fps)
+        else:
+            import imageio.v2 as imageio
+            with warnings.catch_warnings():  # ffmpeg runs by fork+exec: JAX's at-fork warning does not apply
+                warnings.filterwarnings("ignore", message="os.fork")
+                imageio.mimwrite(tmp, list(frames), fps=fps, codec="libx264", macro_block_size=1)
     return path
 
 

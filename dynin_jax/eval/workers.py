@@ -14,8 +14,8 @@ import os
 import threading
 import traceback
 
-from dynin_jax.config_variants import temporary_environ, worker_environ
 from dynin_jax.eval.lanes import RunSpec, WorkerCore
+from dynin_jax.eval.worker_env import temporary_environ, worker_environ
 
 
 class ThreadWorker:

@@ -21,7 +21,6 @@ programs as arguments, so new ones (PPO updates) reuse the compiled decoders.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import time
 from typing import Any, NamedTuple
 
@@ -34,6 +33,7 @@ from dynin_jax.inference.decode import ActionController, Decoder, SpanOutput, ma
 from dynin_jax.inference.decode_settings import DecodeSettings
 from dynin_jax.inference.layouts import DecodeLayout, build_query, joint_layout, single_layout
 from dynin_jax.inference.rerank import RerankResult, RerankSettings, make_reranker
+from dynin_jax.io.names import did_you_mean
 from dynin_jax.objectives import LayoutConfig
 from dynin_jax.tokens import Modality, TokenSpace
 
@@ -59,8 +59,7 @@ DEFAULT_COMPOSITION = "goal_guided"
 def composition_spec(name: str) -> CompositionSpec:
     """The spec of a composition name; unknown names raise a ValueError naming the closest one."""
     if name not in COMPOSITIONS:
-        close = difflib.get_close_matches(str(name), list(COMPOSITIONS), n=1, cutoff=0.3)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
+        hint = did_you_mean(name, COMPOSITIONS, cutoff=0.3)
         raise ValueError(f"unknown inference composition {name!r}; expected one of {list(COMPOSITIONS)}{hint}")
     return COMPOSITIONS[name]
 

@@ -43,6 +43,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dynin_jax.io.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
+
 NEG = -1e9          # finite "minus infinity": keeps where-masked gradients free of NaN
 NUM_SCALARS = 4     # max p, entropy, p1 - p2, k/K
 TRACE_DTYPES = ("float32", "bfloat16", "float16")
@@ -258,9 +260,6 @@ def abstract_params(cfg: ControllerConfig):
 def load_controller(path: str, *, greedy: bool = True) -> Controller:
     """Restore a controller checkpoint: a `checkpoints` directory (latest step) or one step directory
     written by `dynin_jax.rl.train` (Orbax items params / opt_state / meta)."""
-    # train/checkpoint moves to io/ (issue 33); until then inference reaches it here, where only loaders need it
-    from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
-
     directory, step = resolve_weights_path(os.fspath(path))
     ckpt = Checkpointer(directory, keep=10**6)
     try:

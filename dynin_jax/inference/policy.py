@@ -21,7 +21,6 @@ controller trained by `configs/rl_remask.py` (`inference.controller`; decode def
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import os
 import time
 from typing import Any, Callable, Mapping, Protocol, Sequence
@@ -36,8 +35,10 @@ from dynin_jax.inference.decode_settings import DecodeSettings
 from dynin_jax.inference.layouts import instruction_span, metadata_span
 from dynin_jax.inference.metrics import chunk_metrics
 from dynin_jax.inference.rerank import RerankSettings
-from dynin_jax.objectives.policy_spec import PolicySpec
+from dynin_jax.io.checkpoint import Checkpointer, resolve_weights_path
+from dynin_jax.io.names import did_you_mean
 from dynin_jax.objectives import rollout_metadata_text
+from dynin_jax.objectives.policy_spec import PolicySpec
 from dynin_jax.tokenizers.action import ActionStats, detokenize_with_stats
 from dynin_jax.tokenizers.sensor import SensorSpec, tokenize_sensor
 from dynin_jax.tokenizers.text import load_text_tokenizer
@@ -70,8 +71,7 @@ def make_vision_tokenizer(name: str, spec, space: TokenSpace) -> VisionTokenizer
     if name not in VISION_TOKENIZERS and os.path.isdir(name):
         return CheckpointVisionTokenizer(name, space)
     if name not in VISION_TOKENIZERS:
-        close = difflib.get_close_matches(name, list(VISION_TOKENIZERS), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
+        hint = did_you_mean(name, VISION_TOKENIZERS, cutoff=0.6)
         raise ValueError(f"data.vision_tokenizer={name!r} has no registered tokenizer (known: "
                          f"{sorted(VISION_TOKENIZERS)}){hint} and is not a tokenizer checkpoint directory; "
                          f"add one with register_vision_tokenizer")
@@ -162,8 +162,6 @@ class Policy:
         execution, seed, controller: an `inference.controller.Controller`, e.g. `load_controller(DIR)`).
         The layout, chunk and tokenizers come from the checkpoint's policy spec (`PolicySpec.from_meta`).
         """
-        from dynin_jax.train.checkpoint import Checkpointer, resolve_weights_path
-
         directory, step = resolve_weights_path(checkpoint_dir)
         ckpt = Checkpointer(directory, keep=10**6)
         try:
@@ -377,8 +375,7 @@ def _pick_stats(all_stats: Mapping[str, Any], source: str | None, where: str) ->
                              f"{sorted(all_stats)}; pass Policy.load(..., source=NAME)")
         source = next(iter(all_stats))
     if source not in all_stats:
-        close = difflib.get_close_matches(source, list(all_stats), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
+        hint = did_you_mean(source, all_stats, cutoff=0.6)
         raise ValueError(f"checkpoint {where} has no action statistics for source {source!r} "
                          f"(has {sorted(all_stats)}){hint}")
     return ActionStats.from_dict(all_stats[source])

@@ -12,13 +12,13 @@ import dataclasses
 import os
 from typing import Any, Callable, Mapping
 
-from dynin_jax.config_variants import ConfigError, check_choice, check_ranges, config_section
 from dynin_jax.envs.mjx_libero import render
 from dynin_jax.envs.mjx_libero.tasks.init_states import MAX_DEMOS_PER_TASK
 from dynin_jax.envs.mjx_libero.tasks import SUITE_ALIASES, SUITES, suite_tasks
 from dynin_jax.eval import config as eval_config
 from dynin_jax.inference.compose import COMPOSITIONS
 from dynin_jax.inference.decode_settings import ACTION_PRESETS, CACHE_MODES
+from dynin_jax.io.config import ConfigError, check_choice, check_ranges, config_section
 from dynin_jax.tokenizers.vision import lfq_train_config
 from dynin_jax.tokens import TokenSpace
 from dynin_jax.train import config as train_config

@@ -21,6 +21,8 @@ import time
 
 import numpy as np
 
+from dynin_jax.eval.worker_env import pin_worker_gpu, temporary_environ, worker_environ
+
 DEFAULT_ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal",
                    "long": "libero_10"}
 
@@ -136,7 +138,6 @@ def collect_many(jobs: list[TaskJob], workers: int) -> list[dict]:
         with ThreadPoolExecutor(min(workers, len(jobs)), thread_name_prefix="collect") as pool:
             return list(pool.map(collect_one, jobs))
     import multiprocessing as mp
-    from dynin_jax.config_variants import pin_worker_gpu, temporary_environ, worker_environ
     # the workers simulate on CPU (C MuJoCo); off the accelerator the parent may hold unless they render on it
     renderer = "warp" if any(j.renderer == "warp" for j in jobs) else "auto"
     if renderer == "warp":

@@ -28,7 +28,8 @@ from typing import Sequence
 
 import jax
 
-from dynin_jax.config_variants import ConfigError, check_choice, cli_error, load_config_file, set_override
+from dynin_jax.io import checkpoint as io_checkpoint
+from dynin_jax.io.config import ConfigError, check_choice, cli_error, load_config_file, set_override
 from dynin_jax.recipes import stages as st
 from dynin_jax.recipes.checks import check_recipe_config
 from dynin_jax.train.launch import set_gpu_xla_flags
@@ -56,7 +57,7 @@ def load_config(spec: str) -> dict:
 
 def apply_overrides(cfg: dict, overrides: Sequence[str]) -> dict:
     """['train.optim.peak_lr=1e-4', 'evaluate.episodes=10']: each value parsed as the type of the value it
-    replaces (config_variants.set_override); an unknown key or a bad value is a ConfigError naming the --set."""
+    replaces (io.config.set_override); an unknown key or a bad value is a ConfigError naming the --set."""
     cfg = copy.deepcopy(cfg)
     for o in overrides:
         key, sep, value = o.partition("=")
@@ -288,7 +289,6 @@ class Recipe:
             return True, summary, []
         from dynin_jax.recipes.demos import frame_pool
         from dynin_jax.tokenizers.vision.lfq_trainer import run as run_tokenizer
-        from dynin_jax.train.checkpoint import Checkpointer
         import numpy as np
         if int(tcfg["data"]["image_size"]) != size:
             raise ValueError(f"tokenizer.config.data.image_size={tcfg['data']['image_size']} != "
@@ -308,7 +308,7 @@ class Recipe:
         if budget_cut:
             cfg["run"]["time_limit_s"] = max(self.remaining_s() - 30.0, 1.0)
         last = run_tokenizer(cfg, self.tokenizer_dir, image_source=source, heldout=held)
-        ck = Checkpointer(os.path.join(self.tokenizer_dir, "checkpoints"))
+        ck = io_checkpoint.Checkpointer(os.path.join(self.tokenizer_dir, "checkpoints"))
         try:
             step = ck.latest_step()
         finally:
@@ -373,7 +373,6 @@ class Recipe:
         import jax
 
         from dynin_jax.train import config as config_lib
-        from dynin_jax.train.checkpoint import Checkpointer
         from dynin_jax.train.loop import run as run_train
         tc = self.train_config()
         if self.uses_token_cache():
@@ -393,7 +392,7 @@ class Recipe:
         last = run_train(cfg, self.train_dir)
         if cfg.run.fit_steps_to_s > 0:  # the horizon the run fitted to its time (train/config.json, as it ran)
             cfg = config_lib.from_dict(st.read_json(os.path.join(self.train_dir, "config.json")))
-        ck = Checkpointer(os.path.join(self.train_dir, "checkpoints"))
+        ck = io_checkpoint.Checkpointer(os.path.join(self.train_dir, "checkpoints"))
         try:
             step = ck.latest_step()
         finally:
@@ -494,8 +493,7 @@ class Recipe:
 
     def checkpoint_step(self, index: int | None = None) -> int:
         """The training step of kept checkpoint `index` (sorted by step; None or -1 = the final one)."""
-        from dynin_jax.train.checkpoint import Checkpointer
-        ck = Checkpointer(self.checkpoint_dir, keep=10**6)
+        ck = io_checkpoint.Checkpointer(self.checkpoint_dir, keep=10**6)
         try:
             steps = ck.all_steps()
         finally:

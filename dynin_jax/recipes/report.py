@@ -10,30 +10,16 @@ import glob
 import json
 import os
 
+from dynin_jax.io.files import atomic_write
+from dynin_jax.io.metrics import read_metrics
 from dynin_jax.recipes.demos import short_name
 from dynin_jax.recipes.report_figures import (OBJECTIVES, frame_strip, plot_curves, plot_success,
                                               plot_success_curve)
 from dynin_jax.recipes.stages import read_json, write_json
-from dynin_jax.train.metrics import one_row_per_step
+
 SECTIONS = ("## Commands and device time", "## Data", "## Vision tokenizer", "## Training",
             "## Offline metrics (held-out demos)", "## LIBERO success (mjx_libero rollouts)", "## Videos",
             "## Status")
-
-
-def read_metrics(path: str) -> list[dict]:
-    """Rows of a metrics.jsonl (none if it is absent), one per step: rows of steps a resume replayed are
-    superseded by the replay's (`train.metrics.one_row_per_step`)."""
-    rows = []
-    if os.path.exists(path):
-        with open(path) as f:
-            for line in f:
-                line = line.strip()
-                if line:
-                    try:
-                        rows.append(json.loads(line))
-                    except ValueError:
-                        pass  # a line cut by a kill
-    return one_row_per_step(rows)
 
 
 def _f(x, nd=1, pct=False):
@@ -184,7 +170,7 @@ def write_report(recipe) -> list[str]:
     if tr.get("stopped_early"):
         L.append(f"Training was {tr['stopped_early']} (`--train-budget-s`), so the learning-rate schedule, "
                  f"set for {tc['optim']['total_steps']} steps, did not finish.")
-    rows = read_metrics(os.path.join(root, "train", "metrics.jsonl"))
+    rows = read_metrics(os.path.join(root, "train", "metrics.jsonl"), missing_ok=True)
     timed = [r for r in rows if r.get("step_time_s")][1:]  # the first window holds compilation
     if timed:
         per = sum(r["step_time_s"] for r in timed) / len(timed)
@@ -294,12 +280,7 @@ def write_report(recipe) -> list[str]:
         L.append(f"\n- {k}: {v}")
     L.append("")
 
-    path = os.path.join(docs, "results.md")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write("\n".join(L))
-    os.replace(tmp, path)
-    written.append(path)
+    written.append(atomic_write(os.path.join(docs, "results.md"), "\n".join(L)))
     written.append(write_json(os.path.join(docs, "results_summary.json"),
                               {"success": table, "offline": off if isinstance(off, dict) else None,
                                "stages": summ}))

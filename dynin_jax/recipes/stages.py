@@ -21,6 +21,8 @@ import shutil
 import time
 from typing import Any, Iterable
 
+from dynin_jax.io.files import atomic_json
+
 INPUTS = "_inputs.json"
 DONE = "_DONE.json"
 
@@ -38,15 +40,8 @@ def digest(obj: Any) -> str:
 
 
 def write_json(path: str, obj: Any) -> str:
-    """Atomic JSON write (temp file + rename)."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True, default=str)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
+    """Atomic JSON write of a stage file (markers, inputs, summaries): sorted keys, flushed to disk."""
+    return atomic_json(path, obj, fsync=True, indent=1, sort_keys=True, default=str)
 
 
 def read_json(path: str) -> Any | None:

@@ -19,13 +19,14 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from dynin_jax.config_variants import ConfigError, check_choice, check_ranges, config_section, did_you_mean, plain
 from dynin_jax.envs.mjx_libero.env import INIT_MODES
 from dynin_jax.envs.mjx_libero.scene import CAMERAS
 from dynin_jax.envs.mjx_libero.tasks import get_task
 from dynin_jax.inference.compose import COMPOSITIONS
 from dynin_jax.inference.controller import TRACE_DTYPES
 from dynin_jax.inference.decode_settings import CACHE_MODES
+from dynin_jax.io.config import ConfigError, check_choice, check_ranges, config_section, plain
+from dynin_jax.io.names import did_you_mean
 from dynin_jax.rl.ppo import PPOConfig
 from dynin_jax.rl.rollout import RewardConfig
 

@@ -23,6 +23,8 @@ import numpy as np
 
 from dynin_jax.inference.decode_settings import DecodeSettings, SpanSchedule
 from dynin_jax.inference.policy import ExecutionSettings, Policy
+from dynin_jax.io.checkpoint import Checkpointer, resolve_weights_path
+from dynin_jax.io.metrics import MetricsWriter
 from dynin_jax.rl import config as config_lib
 from dynin_jax.inference import controller as ctl
 from dynin_jax.rl import ppo
@@ -33,8 +35,6 @@ log = logging.getLogger("dynin_jax.rl")
 
 def policy_meta(checkpoint: str) -> dict[str, Any]:
     """The meta item of a policy checkpoint (model config, config, token space, statistics)."""
-    from dynin_jax.train.checkpoint import Checkpointer, resolve_weights_path
-
     directory, step = resolve_weights_path(checkpoint)
     ck = Checkpointer(directory, keep=10**6)
     try:
@@ -91,9 +91,6 @@ def run(cfg: config_lib.RLConfig | Mapping[str, Any], workdir: str, *, policy_ch
     """Train (or resume) the controller for `run.iterations` iterations; returns the last metrics row.
     policy_checkpoint overrides `policy.checkpoint`; envs: {task: Env} to reuse (tests, benchmarks);
     on_save(iteration, controller params) is called with the in-memory parameters of every saved iteration."""
-    from dynin_jax.train.checkpoint import Checkpointer
-    from dynin_jax.train.metrics import MetricsWriter
-
     if not isinstance(cfg, config_lib.RLConfig):
         cfg = config_lib.from_dict(cfg)
     checkpoint = policy_checkpoint or cfg.policy.checkpoint

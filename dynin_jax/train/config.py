@@ -11,7 +11,7 @@ Field groups (documented in README "Configuration"):
   run         steps, logging, checkpointing, seed, weights-only initialisation
 
 Every field is checked when the sections are built (types against the annotations in
-`config_variants.config_section`, ranges and names in each section's `__post_init__`), so a bad config fails
+`io.config.config_section`, ranges and names in each section's `__post_init__`), so a bad config fails
 with a `ConfigError` naming the field before any work; files and devices are checked by `train/preflight.py`.
 """
 
@@ -20,14 +20,14 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from dynin_jax.config_variants import (ConfigError, check_choice, check_range, check_ranges, config_section,
-                                      did_you_mean, plain)
+from dynin_jax.io.config import ConfigError, check_choice, check_range, check_ranges, config_section, plain
+from dynin_jax.io.names import did_you_mean
 from dynin_jax.model.config import ATTENTION_IMPLS, DTYPES, PRESETS, ModelConfig
 from dynin_jax.model.remat import check_policy_name
 from dynin_jax.objectives.layouts import LayoutConfig, Objective
 from dynin_jax.tokens import SPACE_NAMES, TokenSpace
 
-RESUME_MODES = ("latest", "latest_valid")  # train/checkpoint.py RESUME_MODES (that module imports Orbax)
+RESUME_MODES = ("latest", "latest_valid")  # io/checkpoint.py RESUME_MODES (that module imports Orbax)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,6 @@ schedule.at(n); each request in it is one micro-batch of its objective, weighted
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import os
 import time
@@ -19,15 +18,16 @@ import jax
 import numpy as np
 
 from dynin_jax import model as model_lib
+from dynin_jax.io.checkpoint import Checkpointer, CheckpointError, policy_meta, resolve_weights_path
+from dynin_jax.io.files import atomic_json
+from dynin_jax.io.metrics import MetricsWriter
 from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, mixture_loss
 from dynin_jax.objectives.policy_spec import PolicySpec
 from dynin_jax.train import sharding as sh
-from dynin_jax.train.checkpoint import Checkpointer, CheckpointError, policy_meta, resolve_weights_path
 from dynin_jax.train import config as config_lib
 from dynin_jax.train.config import FIT_UPDATES, TrainConfig
 from dynin_jax.train.data_feed import BatchFeed, build_feed
 from dynin_jax.train.device_feed import DeviceFeed
-from dynin_jax.train.metrics import MetricsWriter
 from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer
 from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, without_full_attn_mask, zero_grads
 
@@ -232,10 +232,7 @@ def fitted_steps(seconds_left: float, seconds_per_update: float, done: int) -> i
 
 
 def _write_config(cfg: TrainConfig, workdir: str) -> None:
-    tmp = os.path.join(workdir, "config.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(cfg.to_dict(), f, indent=2)
-    os.replace(tmp, os.path.join(workdir, "config.json"))
+    atomic_json(os.path.join(workdir, "config.json"), cfg.to_dict(), indent=2)
 
 
 def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:

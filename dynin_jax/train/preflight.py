@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import os
 
-from dynin_jax.config_variants import ConfigError
+from dynin_jax.io.config import ConfigError
 from dynin_jax.train.config import TrainConfig
 from dynin_jax.train.sharding import mesh_shape
 

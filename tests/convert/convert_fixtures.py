@@ -14,9 +14,9 @@ from safetensors.numpy import save_file
 
 from dynin_jax import model as model_lib
 from dynin_jax.convert import keymap
+from dynin_jax.io.checkpoint import Checkpointer
 from dynin_jax.model.layers import LAYER_PARAMS
 from dynin_jax.tokens import TokenSpace
-from dynin_jax.train.checkpoint import Checkpointer
 
 ROOT = os.path.join(os.path.dirname(__file__), "..", "..")
 ACTION_STATS = {"synthetic_reach": {"low": [-1.0] * 7, "high": [1.0] * 7, "gripper_dims": [6]}}

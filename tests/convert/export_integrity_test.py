@@ -12,8 +12,8 @@ from convert_fixtures import flat_params, llada_config_json, make_checkpoint, to
 from dynin_jax import model as model_lib
 from dynin_jax.convert import from_torch, to_torch
 from dynin_jax.convert.errors import ConversionError
-from dynin_jax.train import checksums
-from dynin_jax.train.checkpoint import Checkpointer, CorruptCheckpointError
+from dynin_jax.io import checksums
+from dynin_jax.io.checkpoint import Checkpointer, CorruptCheckpointError
 
 
 def _largest_data_file(root: str) -> str:

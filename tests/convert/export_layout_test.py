@@ -13,9 +13,9 @@ from safetensors import safe_open
 from convert_fixtures import ACTION_STATS, flat_params, make_checkpoint
 from dynin_jax.convert import to_torch, weights_io
 from dynin_jax.convert.errors import ConversionError
+from dynin_jax.io import checksums
 from dynin_jax.model.layers import LAYER_PARAMS
 from dynin_jax.tokens import TokenSpace
-from dynin_jax.train import checksums
 
 SHARD = 300_000  # bytes; the largest tiny tensor (wte / head, 800 x 128 fp32) is 409600
 

@@ -126,7 +126,7 @@ def _fail_mid_write(kind: str, monkeypatch) -> type:
 
 @pytest.mark.parametrize("kind", ["read", "shape", "write"])
 def test_failure_mid_write_leaves_no_step_and_no_temporary_files(tiny, tmp_path, monkeypatch, kind):
-    from dynin_jax.train.checkpoint import Checkpointer, resolve_weights_path
+    from dynin_jax.io.checkpoint import Checkpointer, resolve_weights_path
 
     _, cfg, p = tiny
     hf, out, fresh = str(tmp_path / "hf"), str(tmp_path / "out"), str(tmp_path / "fresh")

@@ -37,7 +37,7 @@ def tiny_checkpoint(tmp_path_factory):
     from dynin_jax.data.samples import compute_action_stats
     from dynin_jax.data.synthetic import generate_dataset
     from dynin_jax.train import config as config_lib
-    from dynin_jax.train.checkpoint import save_weights
+    from dynin_jax.io.checkpoint import save_weights
     spec = importlib.util.spec_from_file_location("stage1_cfg_eval", os.path.join(ROOT, "configs", "stage1_oxe.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

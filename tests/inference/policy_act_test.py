@@ -14,10 +14,10 @@ from dynin_jax.data.samples import compute_action_stats
 from dynin_jax.inference import DecodeSettings
 from dynin_jax.inference.metrics import chunk_metrics
 from dynin_jax.inference.policy import ExecutionSettings, Policy, RecedingHorizon, make_vision_tokenizer
+from dynin_jax.io.checkpoint import save_weights
 from dynin_jax.objectives import rollout_metadata_text
 from dynin_jax.tokenizers.text import ByteTokenizer
 from dynin_jax.train import config as config_lib
-from dynin_jax.train.checkpoint import save_weights
 
 from inference_fakes import RecordingBackbone
 

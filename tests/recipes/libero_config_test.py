@@ -148,7 +148,7 @@ def test_sim_hybrid_variant_runs_c_physics_into_the_warp_renderer(tmp_path):
 
 
 def test_worker_environ_keeps_only_warp_rendering_workers_on_the_accelerator():
-    from dynin_jax.config_variants import worker_environ
+    from dynin_jax.eval.worker_env import worker_environ
     assert worker_environ()["JAX_PLATFORMS"] == "cpu" and worker_environ("cpu")["CUDA_VISIBLE_DEVICES"] == ""
     w = worker_environ("warp")
     assert "JAX_PLATFORMS" not in w and "CUDA_VISIBLE_DEVICES" not in w
@@ -156,7 +156,7 @@ def test_worker_environ_keeps_only_warp_rendering_workers_on_the_accelerator():
 
 
 def test_warp_rendering_workers_run_without_warp_graph_capture_unless_asked(monkeypatch):
-    from dynin_jax.config_variants import worker_environ
+    from dynin_jax.eval.worker_env import worker_environ
     from dynin_jax.envs.mjx_libero.physics.mjx_backend import GRAPH_MODES
     monkeypatch.delenv("DYNIN_WARP_GRAPH_MODE", raising=False)
     assert worker_environ("warp", 2)["DYNIN_WARP_GRAPH_MODE"] == "none" and "none" in GRAPH_MODES
@@ -168,7 +168,7 @@ def test_warp_rendering_workers_run_without_warp_graph_capture_unless_asked(monk
 def test_rendering_workers_are_spread_over_the_visible_gpus(monkeypatch):
     import multiprocessing as mp
 
-    from dynin_jax.config_variants import pin_worker_gpu, visible_gpus, worker_environ
+    from dynin_jax.eval.worker_env import pin_worker_gpu, visible_gpus, worker_environ
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1,2")
     assert visible_gpus() == ["0", "1", "2"]
     assert [worker_environ("warp", i)["CUDA_VISIBLE_DEVICES"] for i in range(5)] == ["0", "1", "2", "0", "1"]

@@ -37,7 +37,7 @@ class _FakeCheckpointer:
 
 @pytest.fixture
 def fake_train(monkeypatch):
-    import dynin_jax.train.checkpoint as ck_mod
+    import dynin_jax.io.checkpoint as ck_mod
     import dynin_jax.train.loop as loop_mod
 
     def install(step):

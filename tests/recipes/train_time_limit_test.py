@@ -4,9 +4,9 @@ continues from that checkpoint (what the recipe relies on for <= 10-minute devic
 import os
 import time
 
+from dynin_jax.io.checkpoint import Checkpointer
 from dynin_jax.recipes.libero import load_config
 from dynin_jax.train import config as config_lib
-from dynin_jax.train.checkpoint import Checkpointer
 from dynin_jax.train.loop import run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -13,11 +13,11 @@ from dynin_jax.inference import Backbone, DecodeSettings, SpanSchedule, build_qu
 from dynin_jax.inference import single_layout
 from dynin_jax.inference.layouts import instruction_span
 from dynin_jax.inference.policy import Policy
+from dynin_jax.io.checkpoint import CheckpointError
 from dynin_jax.objectives import LayoutConfig
 from dynin_jax.inference import controller as ctl
 from dynin_jax.rl import ppo
 from dynin_jax.tokens import Modality, TokenSpace
-from dynin_jax.train.checkpoint import CheckpointError
 
 from rl_helpers import commit_all_params, write_controller_checkpoint, write_policy_checkpoint
 

@@ -11,8 +11,8 @@ from dynin_jax import model as model_lib
 from dynin_jax.data.samples import compute_action_stats
 from dynin_jax.data.synthetic import generate_dataset
 from dynin_jax.inference import controller as ctl
+from dynin_jax.io.checkpoint import Checkpointer, save_weights
 from dynin_jax.train import config as config_lib
-from dynin_jax.train.checkpoint import Checkpointer, save_weights
 
 ROOT = os.path.join(os.path.dirname(__file__), "..", "..")
 

@@ -14,9 +14,9 @@ import orbax.checkpoint as ocp
 import pytest
 
 from dynin_jax.inference.policy import Policy
+from dynin_jax.io import checksums
+from dynin_jax.io.checkpoint import Checkpointer, CorruptCheckpointError, policy_meta
 from dynin_jax.tokenizers.action import ActionStats
-from dynin_jax.train import checksums
-from dynin_jax.train.checkpoint import Checkpointer, CorruptCheckpointError, policy_meta
 from dynin_jax.train.loop import Trainer
 
 from train_test import tiny_cfg

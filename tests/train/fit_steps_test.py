@@ -6,8 +6,8 @@ import os
 
 import pytest
 
+from dynin_jax.io.checkpoint import Checkpointer
 from dynin_jax.train import config as config_lib
-from dynin_jax.train.checkpoint import Checkpointer
 from dynin_jax.train.config import FIT_UPDATES
 from dynin_jax.train.loop import fitted_steps, run
 

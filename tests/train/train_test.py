@@ -8,11 +8,11 @@ import jax
 import numpy as np
 import pytest
 
+from dynin_jax.io.checkpoint import CheckpointError
+from dynin_jax.io.metrics import read_metrics
 from dynin_jax.train import config as config_lib
 from dynin_jax.train import sharding as sh
-from dynin_jax.train.checkpoint import CheckpointError
 from dynin_jax.train.loop import MetricsWindow, Trainer, run
-from dynin_jax.train.metrics import read_metrics
 
 from config_test import load_stage1
 

@@ -3,7 +3,7 @@
 A tokenizer checkpoint is an Orbax step directory `<dir>/<step>/` with items `params` (the MAGViT
 params tree), `meta` (JSON: kind, MagvitConfig, TokenSpace, provenance, eval numbers) and, for
 trained ones, `opt_state`. `import_magvit` writes step 0 of a new directory; the LFQ trainer writes
-`<workdir>/checkpoints/<step>/` through `dynin_jax.train.checkpoint.Checkpointer`.
+`<workdir>/checkpoints/<step>/` through `dynin_jax.io.checkpoint.Checkpointer`.
 
     encode, decode, info = load_tokenizer("runs/tok/checkpoints", space=space)
     ids = encode(images_uint8)          # [..., H, W, 3] -> int32[..., N] global vision ids
@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from dynin_jax.io.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
 from dynin_jax.tokenizers.vision import magvit
 from dynin_jax.tokenizers.vision.magvit_config import MagvitConfig
 from dynin_jax.tokens import TokenSpace
@@ -59,8 +60,6 @@ def save_params_checkpoint(directory: str, step: int, params, cfg: MagvitConfig,
 def resolve_tokenizer_path(path: str) -> tuple[str, int]:
     """A run workdir (holding checkpoints/), a checkpoint directory or one step directory ->
     (checkpoint directory, step); the latest step when none is named."""
-    from dynin_jax.train.checkpoint import resolve_weights_path
-
     path = os.path.abspath(path)
     if os.path.isdir(os.path.join(path, "checkpoints")) and not os.path.exists(
             os.path.join(path, "_CHECKPOINT_METADATA")):
@@ -70,8 +69,6 @@ def resolve_tokenizer_path(path: str) -> tuple[str, int]:
 
 def restore_tokenizer(path: str, *, dtype: str | None = None):
     """-> (params, MagvitConfig, meta) of a tokenizer checkpoint (see `resolve_tokenizer_path`)."""
-    from dynin_jax.train.checkpoint import Checkpointer, CheckpointError
-
     directory, step = resolve_tokenizer_path(path)
     ckpt = Checkpointer(directory)
     try:

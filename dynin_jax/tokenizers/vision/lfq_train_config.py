@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from dynin_jax.config_variants import check_choice, check_ranges, config_section
+from dynin_jax.io.config import check_choice, check_ranges, config_section
 from dynin_jax.tokenizers.vision.magvit_config import MagvitConfig
 from dynin_jax.tokens import SPACE_NAMES, TokenSpace
 

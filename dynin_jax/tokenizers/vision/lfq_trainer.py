@@ -21,6 +21,8 @@ import numpy as np
 import optax
 
 from dynin_jax.eval.image_metrics import psnr, ssim
+from dynin_jax.io.checkpoint import Checkpointer
+from dynin_jax.io.metrics import MetricsWriter
 from dynin_jax.tokenizers.vision import lfq, magvit
 from dynin_jax.tokenizers.vision.checkpoint_io import tokenizer_meta
 from dynin_jax.tokenizers.vision.image_sources import ImageSource, heldout_images, make_image_source
@@ -112,9 +114,6 @@ def run(cfg: TokenizerTrainConfig | Mapping[str, Any], workdir: str, *, image_so
         heldout: np.ndarray | None = None) -> dict[str, Any]:
     """Train (or resume) until `run.max_steps` or `run.time_limit_s`; returns the last metrics row
     (with the final held-out eval under `eval/*`)."""
-    from dynin_jax.train.checkpoint import Checkpointer
-    from dynin_jax.train.metrics import MetricsWriter
-
     if not isinstance(cfg, TokenizerTrainConfig):
         cfg = from_dict(cfg)
     mcfg, space, d, r = cfg.magvit_config(), cfg.token_space(), cfg.data, cfg.run

@@ -17,6 +17,8 @@ import sys
 
 import numpy as np
 
+from dynin_jax.io.files import atomic_path
+
 
 def render_frames(suites, episodes: int, every: int, image_size: int, num_envs: int = 10, progress=None):
     from dynin_jax.envs.mjx_libero.collect import collect_task
@@ -64,9 +66,8 @@ def main(argv=None) -> int:
         ap.error(f"--out {args.out}: directory {out_dir} does not exist")
     with tqdm(unit="ep", desc="render", file=sys.stderr) as bar:
         images, episode = render_frames(suites, args.episodes, args.every, args.image_size, progress=bar)
-    tmp = args.out + ".tmp.npz"
-    np.savez_compressed(tmp, images=images, episode=episode)
-    os.replace(tmp, args.out)
+    with atomic_path(args.out, suffix=".npz") as tmp:  # np.savez names its file *.npz
+        np.savez_compressed(tmp, images=images, episode=episode)
     print(json.dumps({"out": args.out, "frames": int(len(images)), "episodes": int(episode.max()) + 1,
                       "bytes": os.path.getsize(args.out)}))
     return 0

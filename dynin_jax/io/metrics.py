@@ -1,4 +1,4 @@
-"""Metrics sinks: JSON lines (always), TensorBoard (optional), console progress bar.
+"""Metrics of a run: `workdir/metrics.jsonl` (one JSON row per logged step, always), TensorBoard (optional).
 
 A resumed run replays the steps after its checkpoint and appends their rows again; `read_metrics`
 (what plots and reports read) keeps one row per step: the one of the run that went on.
@@ -56,10 +56,13 @@ class MetricsWriter:
             self._tb.close()
 
 
-def read_metrics(path: str) -> list[dict[str, Any]]:
+def read_metrics(path: str, *, missing_ok: bool = False) -> list[dict[str, Any]]:
     """The rows of a metrics.jsonl, one per step (`one_row_per_step`). A line that is not JSON (a row
-    cut by a kill) is skipped with a warning naming the file and line."""
+    cut by a kill) is skipped with a warning naming the file and line. `missing_ok`: no file, no rows
+    (reports of runs that logged nothing yet); else FileNotFoundError."""
     rows = []
+    if missing_ok and not os.path.exists(path):
+        return rows
     with open(path) as f:
         for n, line in enumerate(f, 1):
             if line.strip():

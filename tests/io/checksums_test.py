@@ -10,7 +10,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from dynin_jax.train import checksums
+from dynin_jax.io import checksums
 
 M = 0xFFFFFFFF
 

@@ -3,7 +3,7 @@ action statistics, data-iterator state). Orbax writes each step under a temporar
 it when complete, so a crash never leaves a step that `latest_step` trusts.
 
 Integrity: once Orbax has finalized a step, `checksums.json` records a crc32c of every file and a
-hash of every array (`dynin_jax.train.checksums`). Every restore (resume, weights-only load,
+hash of every array (`dynin_jax.io.checksums`). Every restore (resume, weights-only load,
 `Policy.load`, the converters) checks the files it reads before Orbax opens them and the restored
 arrays after, and raises one `CheckpointError` naming the step, the files and the arrays. A step
 without `checksums.json` (written before checksums existed) is restored with a warning, unverified.
@@ -21,7 +21,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
-from dynin_jax.train import checksums
+from dynin_jax.io import checksums
 
 ITEMS = ("params", "opt_state", "meta")
 RESUME_MODES = ("latest", "latest_valid")

@@ -23,7 +23,6 @@ import itertools
 import json
 import math
 import os
-import tempfile
 from typing import Any, Iterator
 
 import crc32c
@@ -32,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 import tensorstore as ts
+
+from dynin_jax.io.files import atomic_json
 
 FILENAME = "checksums.json"
 FORMAT = 1
@@ -230,18 +231,7 @@ def write(step_dir: str, step: int, arrays: dict[str, dict]) -> str:
     crcs = _crcs(step_dir, rels)
     files = {r: {"size": os.path.getsize(os.path.join(step_dir, r)), "crc32c": crcs[r]} for r in rels}
     doc = {"format": FORMAT, "step": int(step), "files": files, "arrays": arrays, "crc32c": _body_crc(files, arrays)}
-    fd, tmp = tempfile.mkstemp(dir=step_dir, prefix=f".{FILENAME}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=1, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, os.path.join(step_dir, FILENAME))
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return os.path.join(step_dir, FILENAME)
+    return atomic_json(os.path.join(step_dir, FILENAME), doc, fsync=True, indent=1, sort_keys=True)
 
 
 def read(step_dir: str) -> dict | None:

@@ -4,8 +4,8 @@ row per step, the replay's; a row cut by a kill is not glued onto the next run's
 import json
 import os
 
+from dynin_jax.io.metrics import MetricsWriter, read_metrics
 from dynin_jax.recipes import report
-from dynin_jax.train.metrics import MetricsWriter, read_metrics
 
 
 def test_resume_replay_leaves_one_metrics_row_per_step(tmp_path):
