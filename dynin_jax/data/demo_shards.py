@@ -23,6 +23,7 @@ from dynin_jax.data import mcap_shards
 from dynin_jax.data.images import decode_image as _decode
 from dynin_jax.data.images import encode_png as _png
 from dynin_jax.data.transforms import StandardEpisode
+from dynin_jax.io.files import atomic_path
 
 ROLES = ("primary", "wrist")
 CAMERA_OF_ROLE = {"primary": "agentview", "wrist": "robot0_eye_in_hand"}
@@ -68,13 +69,13 @@ class DemoWriter:
 
     def _add_npz(self, demo) -> str:
         path = os.path.join(self.out_dir, self.suite, f"{demo.task}__init{demo.init_id:03d}.npz")
-        tmp = path + ".tmp.npz"
-        np.savez_compressed(tmp, agentview=demo.agentview, wrist=demo.wrist, actions=demo.actions,
-                            state=demo.state, joint_pos=demo.joint_pos,
-                            meta=json.dumps({"suite": demo.suite, "task": demo.task, "instruction": demo.instruction,
-                                             "init_id": demo.init_id, "success": bool(demo.success),
-                                             "index": demo.index, "seed": demo.seed}))
-        os.replace(tmp, path)
+        with atomic_path(path, suffix=".npz") as tmp:  # np.savez names its file *.npz
+            np.savez_compressed(tmp, agentview=demo.agentview, wrist=demo.wrist, actions=demo.actions,
+                                state=demo.state, joint_pos=demo.joint_pos,
+                                meta=json.dumps({"suite": demo.suite, "task": demo.task,
+                                                 "instruction": demo.instruction, "init_id": demo.init_id,
+                                                 "success": bool(demo.success), "index": demo.index,
+                                                 "seed": demo.seed}))
         self.paths.append(path)
         return path
 
