@@ -8,20 +8,15 @@ rules themselves in `schedules`); `DecodeSettings` holds one per modality and th
 from __future__ import annotations
 
 import dataclasses
-import difflib
 
 from dynin_jax.inference import schedules
 from dynin_jax.inference.layouts import DecodeLayout
+from dynin_jax.io.names import did_you_mean
 from dynin_jax.objectives.layouts import Span
 from dynin_jax.tokens import Modality
 
 SCHEDULE_KINDS = ("base", "threshold", "cosine", "controller")
 CACHE_MODES = ("none", "prefix")
-
-
-def _closest(name, options) -> str:
-    close = difflib.get_close_matches(str(name), list(options), n=1)
-    return f"; did you mean {close[0]!r}?" if close else ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +42,7 @@ class SpanSchedule:
     def __post_init__(self):
         if self.kind not in SCHEDULE_KINDS:
             raise ValueError(f"SpanSchedule.kind={self.kind!r} must be one of {SCHEDULE_KINDS}"
-                             f"{_closest(self.kind, SCHEDULE_KINDS)}")
+                             f"{did_you_mean(self.kind, SCHEDULE_KINDS, cutoff=0.6)}")
         if self.tokens_per_step < 1:
             raise ValueError(f"SpanSchedule.tokens_per_step={self.tokens_per_step} must be >= 1")
         if not 0.0 < self.tau <= 1.0:
@@ -86,7 +81,7 @@ class DecodeSettings:
     def __post_init__(self):
         if self.cache not in CACHE_MODES:
             raise ValueError(f"DecodeSettings.cache={self.cache!r} must be one of {CACHE_MODES}"
-                             f"{_closest(self.cache, CACHE_MODES)}")
+                             f"{did_you_mean(self.cache, CACHE_MODES, cutoff=0.6)}")
         if self.refresh_window < 0:
             raise ValueError(f"DecodeSettings.refresh_window={self.refresh_window} must be >= 0")
         if self.vision.kind != "cosine":
@@ -103,7 +98,7 @@ class DecodeSettings:
         'controller' (the learned remasking controller; needs `make_decoder(..., controller=)`)."""
         if name not in ACTION_PRESETS:
             raise ValueError(f"unknown decode preset {name!r}; expected one of {sorted(ACTION_PRESETS)}"
-                             f"{_closest(name, ACTION_PRESETS)}")
+                             f"{did_you_mean(name, ACTION_PRESETS, cutoff=0.6)}")
         return cls(action=ACTION_PRESETS[name], **overrides)
 
     def replace(self, **kw) -> "DecodeSettings":
