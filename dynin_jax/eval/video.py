@@ -1,4 +1,4 @@
-"""mp4 episodes (imageio + imageio-ffmpeg) and the choice of which episodes get one.
+"""mp4 episodes (imageio + imageio-ffmpeg), the choice of which episodes get one, and reading them back.
 
 Selection: the first N successes and the first N failures of a task in episode (initial-state) order.
 """
@@ -92,3 +92,23 @@ def _write_cv2(path: str, frames: np.ndarray, fps: int) -> None:
             out.write(np.ascontiguousarray(f[..., ::-1]))  # OpenCV takes BGR
     finally:
         out.release()
+
+
+def read_video(path: str) -> np.ndarray:
+    """uint8[T, H, W, 3] RGB frames of an mp4 (OpenCV, else imageio)."""
+    try:
+        import cv2
+    except ImportError:
+        import imageio.v3 as iio
+        return np.asarray(iio.imread(path))
+    cap = cv2.VideoCapture(path)
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame[..., ::-1])
+    cap.release()
+    if not frames:
+        raise ValueError(f"{path}: no frames could be read")
+    return np.stack(frames)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dynin_jax.eval.video import read_video
+
 OBJECTIVES = ("po", "wm", "gp", "tu")
 
 
@@ -77,26 +79,6 @@ def plot_success_curve(points: list[tuple[int, float, int]], path: str, label: s
     fig.savefig(path)
     plt.close(fig)
     return path
-
-
-def read_video(path: str) -> np.ndarray:
-    """uint8[T, H, W, 3] RGB frames of an mp4 (OpenCV, else imageio)."""
-    try:
-        import cv2
-    except ImportError:
-        import imageio.v3 as iio
-        return np.asarray(iio.imread(path))
-    cap = cv2.VideoCapture(path)
-    frames = []
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        frames.append(frame[..., ::-1])
-    cap.release()
-    if not frames:
-        raise ValueError(f"{path}: no frames could be read")
-    return np.stack(frames)
 
 
 def frame_strip(video: str, path: str, *, every: int = 20, max_frames: int = 10) -> str:
