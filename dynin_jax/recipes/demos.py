@@ -16,20 +16,26 @@ statistics is what `Policy.load` picks without being told a source.
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing as mp
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from dynin_jax.data import images as codec
+from dynin_jax.data.demo_shards import DemoWriter
+from dynin_jax.data.mcap_shards import ShardReader
+from dynin_jax.data.stats import compute_shard_dir_stats, write_stats
+from dynin_jax.envs.mjx_libero import tasks
+from dynin_jax.envs.mjx_libero.collect import collect_task
+from dynin_jax.envs.mjx_libero.env import warm_warp_renderer
 from dynin_jax.eval.worker_env import pin_worker_gpu, temporary_environ, worker_environ
-
-DEFAULT_ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal",
-                   "long": "libero_10"}
-
+from dynin_jax.recipes.stages import write_json
 
 def suite_aliases() -> dict[str, str]:
-    from dynin_jax.envs.mjx_libero import tasks
-    return dict(getattr(tasks, "SUITE_ALIASES", DEFAULT_ALIASES))
+    """{'spatial': 'libero_spatial', ...}: mjx_libero's short suite names."""
+    return dict(tasks.SUITE_ALIASES)
 
 
 def short_name(suite: str) -> str:
@@ -39,7 +45,6 @@ def short_name(suite: str) -> str:
 
 def resolve_suites(spec) -> list[str]:
     """'all' (every suite mjx_libero registers now) | 'spatial+object' | a list -> full suite names."""
-    from dynin_jax.envs.mjx_libero import tasks
     if isinstance(spec, str):
         spec = list(tasks.SUITES) if spec == "all" else [s for s in spec.replace(",", "+").split("+") if s]
     aliases = suite_aliases()
@@ -55,7 +60,6 @@ def resolve_suites(spec) -> list[str]:
 
 def resolve_tasks(suites: list[str], task_spec: str) -> list[tuple[str, int, str, str]]:
     """[(suite, index, task name, instruction)] of the chosen task indices ('' = all) of every suite."""
-    from dynin_jax.envs.mjx_libero import tasks
     out = []
     for suite in suites:
         specs = tasks.suite_tasks(suite)
@@ -94,8 +98,6 @@ class TaskJob:
 
 def collect_one(job: TaskJob) -> dict:
     """Simulate one task's `episodes` expert demos; write its train / held-out (the last `heldout`) shards."""
-    from dynin_jax.envs.mjx_libero.collect import collect_task
-    from dynin_jax.data.demo_shards import DemoWriter
 
     t0 = time.time()
     first_heldout = job.episodes - job.heldout
@@ -134,14 +136,12 @@ def collect_many(jobs: list[TaskJob], workers: int) -> list[dict]:
     if workers <= 1 or len(jobs) <= 1:
         return [collect_one(j) for j in jobs]
     if any(j.backend == "mjx" for j in jobs):
-        from concurrent.futures import ThreadPoolExecutor
         with ThreadPoolExecutor(min(workers, len(jobs)), thread_name_prefix="collect") as pool:
             return list(pool.map(collect_one, jobs))
-    import multiprocessing as mp
+
     # the workers simulate on CPU (C MuJoCo); off the accelerator the parent may hold unless they render on it
     renderer = "warp" if any(j.renderer == "warp" for j in jobs) else "auto"
     if renderer == "warp":
-        from dynin_jax.envs.mjx_libero.env import warm_warp_renderer
         warm_warp_renderer(f"{jobs[0].suite}/{jobs[0].index}", jobs[0].image_size)
     ctx = mp.get_context("spawn")
     with temporary_environ(worker_environ(renderer)), \
@@ -152,9 +152,6 @@ def collect_many(jobs: list[TaskJob], workers: int) -> list[dict]:
 def build_source(root: str, source: str, shard_paths: list[str], pipeline: dict) -> list[str]:
     """shards/<source>/ with relative links to the training shards, stats.json, manifest.json; and
     shards/pipeline.json. Returns the files written."""
-    from dynin_jax.data.mcap_shards import ShardReader
-    from dynin_jax.data.stats import compute_shard_dir_stats, write_stats
-    from dynin_jax.recipes.stages import write_json
 
     src_dir = os.path.join(root, "shards", source)
     os.makedirs(src_dir, exist_ok=True)
@@ -183,7 +180,6 @@ def build_source(root: str, source: str, shard_paths: list[str], pipeline: dict)
 
 def episodes_of(paths: list[str]):
     """Yields (path, episode index, EpisodeEntry) over shards."""
-    from dynin_jax.data.mcap_shards import ShardReader
     for p in paths:
         with ShardReader(p) as sh:
             for i, e in enumerate(sh.episodes):
@@ -192,8 +188,6 @@ def episodes_of(paths: list[str]):
 
 def read_frames(path: str, episode: int, steps, role: str = "primary", size: int | None = None) -> np.ndarray:
     """uint8[len(steps), H, W, 3] frames of one episode (resized to size x size when given)."""
-    from dynin_jax.data import images as codec
-    from dynin_jax.data.mcap_shards import ShardReader
     with ShardReader(path) as sh:
         out = []
         for data, _ in sh.frames(episode, role, [int(s) for s in steps]):

@@ -18,7 +18,15 @@ import time
 import jax
 import numpy as np
 
+from dynin_jax.data.mcap_shards import ShardReader
+from dynin_jax.eval.image_metrics import psnr, ssim
+from dynin_jax.inference.compose import Composer, QueryInputs
+from dynin_jax.inference.decode import make_decoder
+from dynin_jax.inference.decode_settings import DecodeSettings
+from dynin_jax.inference.fidelity import action_fidelity
+from dynin_jax.inference.layouts import build_query, single_layout
 from dynin_jax.recipes.demos import episodes_of, read_frames
+from dynin_jax.tokenizers.action import bins_to_normalized, normalize_with_stats, tokenize_with_stats
 
 
 @dataclasses.dataclass
@@ -33,7 +41,6 @@ class Sample:
 
 
 def heldout_samples(paths: list[str], *, per_episode: int, horizon: int, size: int) -> list[Sample]:
-    from dynin_jax.data.mcap_shards import ShardReader
     out = []
     for p, i, e in episodes_of(paths):
         T = e.num_steps - 1  # transitions; frames 0..T
@@ -57,17 +64,12 @@ def _batches(items, n):
 
 
 def _image_scores(pred: np.ndarray, ref: np.ndarray) -> dict[str, float]:
-    from dynin_jax.eval.image_metrics import psnr, ssim
     return {"psnr": float(np.mean(psnr(pred, ref))), "ssim": float(np.mean(ssim(pred, ref)))}
 
 
 def action_metrics(policy, samples: list[Sample], *, compositions, decodes, no_cache: bool, batch: int,
                    seed: int = 0) -> dict[str, dict[str, float]]:
     """{'<composition>__<decode>[__cachenone]': metrics} over the samples."""
-    from dynin_jax.inference.compose import Composer, QueryInputs
-    from dynin_jax.inference.decode_settings import DecodeSettings
-    from dynin_jax.inference.fidelity import action_fidelity
-    from dynin_jax.tokenizers.action import bins_to_normalized, normalize_with_stats, tokenize_with_stats
 
     space, nb, stats = policy.space, policy.num_bins, policy.stats
     gt_tokens = np.stack([tokenize_with_stats(s.actions, stats, nb, space) for s in samples])
@@ -111,10 +113,6 @@ def action_metrics(policy, samples: list[Sample], *, compositions, decodes, no_c
 
 def image_metrics(policy, samples: list[Sample], decode_images, *, batch: int, seed: int = 0) -> dict:
     """World-model and goal predictions decoded to pixels, against the demo frames."""
-    from dynin_jax.inference.decode import make_decoder
-    from dynin_jax.inference.decode_settings import DecodeSettings
-    from dynin_jax.inference.layouts import build_query, single_layout
-    from dynin_jax.tokenizers.action import tokenize_with_stats
 
     space, nb = policy.space, policy.num_bins
     settings = DecodeSettings.preset("bl7")
