@@ -27,11 +27,11 @@ from dynin_jax.data import images as codec
 from dynin_jax.data.demo_shards import DemoWriter
 from dynin_jax.data.mcap_shards import ShardReader
 from dynin_jax.data.stats import compute_shard_dir_stats, write_stats
-from dynin_jax.envs.mjx_libero import tasks
-from dynin_jax.envs.mjx_libero.collect import collect_task
+from dynin_jax.envs.mjx_libero import collect, tasks
 from dynin_jax.envs.mjx_libero.env import warm_warp_renderer
 from dynin_jax.eval.worker_env import pin_worker_gpu, temporary_environ, worker_environ
 from dynin_jax.recipes.stages import write_json
+
 
 def suite_aliases() -> dict[str, str]:
     """{'spatial': 'libero_spatial', ...}: mjx_libero's short suite names."""
@@ -107,7 +107,7 @@ def collect_one(job: TaskJob) -> dict:
             os.remove(p)  # a unit that runs again rewrites both shards
     with DemoWriter(os.path.join(job.root, "demos"), job.suite, format="mcap") as train_w, \
             DemoWriter(os.path.join(job.root, "heldout"), job.suite, format="mcap") as held_w:
-        for demo in collect_task(f"{job.suite}/{job.name}", job.episodes, num_envs=job.num_envs,
+        for demo in collect.collect_task(f"{job.suite}/{job.name}", job.episodes, num_envs=job.num_envs,
                                  image_size=job.image_size, backend=job.backend, impl=job.impl,
                                  renderer=job.renderer, init=job.init):
             counts["attempted"] += 1
