@@ -2,12 +2,6 @@
 
 from dynin_jax.eval.config import Condition, EvalConfig, Unit
 from dynin_jax.eval.image_metrics import psnr, psnr_jax, ssim, ssim_jax
-
-
-def run_evaluation(cfg, **kw):
-    """See dynin_jax.eval.runner.run_evaluation (imported lazily: it pulls in the env stack)."""
-    from dynin_jax.eval.runner import run_evaluation as _run
-    return _run(cfg, **kw)
-
+from dynin_jax.eval.runner import run_evaluation
 
 __all__ = ["Condition", "EvalConfig", "Unit", "psnr", "psnr_jax", "run_evaluation", "ssim", "ssim_jax"]

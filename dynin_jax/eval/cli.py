@@ -10,6 +10,7 @@ import time
 
 from dynin_jax.envs.mjx_libero.render import RENDERERS
 from dynin_jax.eval.config import NUM_INIT_STATES, EvalConfig, check_source, read_json_list
+from dynin_jax.eval.runner import SetupError, run_evaluation
 from dynin_jax.io.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
 
 EXAMPLES = """examples:
@@ -112,7 +113,6 @@ def checkpoint_sources(path: str) -> list[str] | None:
 
 def main(argv=None, **run_kw) -> int:
     args = parser().parse_args(argv)
-    from dynin_jax.eval.runner import SetupError, run_evaluation
     try:
         cfg = config_from_args(args)
         if cfg.policy == "checkpoint" and cfg.checkpoint and run_kw.get("policy") is None:

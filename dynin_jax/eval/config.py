@@ -12,14 +12,16 @@ import os
 import re
 from typing import Any
 
+from dynin_jax.envs.mjx_libero import perturb, render, tasks
+from dynin_jax.envs.mjx_libero.tasks import instructions
+from dynin_jax.inference.compose import composition_spec
+from dynin_jax.inference.decode_settings import ACTION_PRESETS
 from dynin_jax.io.names import did_you_mean
 
 POLICIES = ("checkpoint", "expert", "random")
 SCHEDULES = ("base", "threshold", "cosine", "controller")
 WORKER_KINDS = ("thread", "process")
 PERTURB_MODES = ("separate", "combined")
-DEFAULT_ALIASES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal",
-                   "long": "libero_10"}
 NUM_INIT_STATES = 50
 # Fields that change what an episode does: a stored task result is reused only when they all match.
 RESULT_FIELDS = ("env", "policy", "checkpoint", "composition", "decode", "schedule", "block", "tau", "controller",
@@ -134,13 +136,8 @@ def check_source(source: str | None, available, checkpoint: str) -> None:
                          f"{', '.join(available)}{did_you_mean(source, available)}")
 
 
-def _tasks_module():
-    from dynin_jax.envs.mjx_libero import tasks
-    return tasks
-
-
 def suite_aliases() -> dict:
-    return dict(getattr(_tasks_module(), "SUITE_ALIASES", DEFAULT_ALIASES))
+    return dict(tasks.SUITE_ALIASES)
 
 
 def short_suite(suite: str) -> str:
@@ -152,7 +149,7 @@ def short_suite(suite: str) -> str:
 
 def resolve_suites(names) -> tuple:
     """Short ('spatial') or full ('libero_spatial') names -> full names of tasks.SUITES, in the given order."""
-    available = tuple(_tasks_module().SUITES)
+    available = tuple(tasks.SUITES)
     aliases = {k: v for k, v in suite_aliases().items() if v in available}
     if names is None:
         return available
@@ -171,9 +168,8 @@ def resolve_suites(names) -> tuple:
 
 def perturb_families(spec: str) -> list[tuple[str, int]]:
     """'camera=2,light=1' -> [('camera', 2), ('light', 1)] after perturb.parse_perturb accepted it."""
-    from dynin_jax.envs.mjx_libero import perturb as mod
-    p = mod.parse_perturb(spec)
-    fams = [(f, int(getattr(p, f, 0) or 0)) for f in mod.FAMILIES]
+    p = perturb.parse_perturb(spec)
+    fams = [(f, int(getattr(p, f, 0) or 0)) for f in perturb.FAMILIES]
     return [(f, lv) for f, lv in fams if lv]
 
 
@@ -197,8 +193,7 @@ def conditions(cfg: EvalConfig) -> list[Condition]:
         base.append(Condition())
     if not cfg.instructions:
         return base
-    from dynin_jax.envs.mjx_libero.tasks import instructions as mod
-    tracks = tuple(getattr(mod, "TRACKS", ()))
+    tracks = tuple(instructions.TRACKS)
     for t in cfg.instructions:
         if t not in tracks:
             raise ValueError(f"--instructions: unknown track {t!r}; available: {', '.join(tracks)}"
@@ -213,7 +208,6 @@ def conditions(cfg: EvalConfig) -> list[Condition]:
 
 def units(cfg: EvalConfig) -> list[Unit]:
     """Every (condition, suite, task) of the evaluation, condition-major then suite order then index."""
-    tasks = _tasks_module()
     suites = resolve_suites(cfg.suites)
     conds = conditions(cfg)
     out = []
@@ -249,7 +243,6 @@ def validate(cfg: EvalConfig) -> None:
         if used:
             raise ValueError(f"--{used[0]} applies to a checkpoint policy, not --policy {cfg.policy}")
     if cfg.decode is not None:
-        from dynin_jax.inference.decode_settings import ACTION_PRESETS
         if cfg.decode not in ACTION_PRESETS:
             raise ValueError(f"--decode must be one of {sorted(ACTION_PRESETS)}, got {cfg.decode!r}"
                              f"{did_you_mean(cfg.decode, ACTION_PRESETS)}")
@@ -263,7 +256,6 @@ def validate(cfg: EvalConfig) -> None:
     if cfg.controller and "controller" not in (cfg.schedule, cfg.decode):
         raise ValueError(f"--controller is used by --schedule controller, not --schedule {cfg.schedule}")
     if cfg.composition is not None:
-        from dynin_jax.inference.compose import composition_spec
         composition_spec(cfg.composition)
     if cfg.block is not None and cfg.block < 0:
         raise ValueError(f"--block must be >= 0 (0 = the whole chunk), got {cfg.block}")
@@ -287,15 +279,13 @@ def validate(cfg: EvalConfig) -> None:
         raise ValueError(f"--impl must be 'jax' or 'warp', got {cfg.impl!r}")
     if cfg.impl == "warp" and cfg.backend != "mjx":
         raise ValueError("--impl warp is an MJX implementation: use it with --backend mjx")
-    from dynin_jax.envs.mjx_libero.render import RENDERERS
-    if cfg.renderer not in RENDERERS:
+    if cfg.renderer not in render.RENDERERS:
         raise ValueError(f"--renderer must be 'auto', 'cpu' or 'warp', got {cfg.renderer!r}")
     if cfg.renderer == "cpu" and cfg.impl == "warp":
         raise ValueError("--impl warp renders with the MJX-Warp renderer; --renderer cpu needs --impl jax or --backend c")
     if cfg.videos < 0:
         raise ValueError(f"--videos must be >= 0, got {cfg.videos}")
     if cfg.image_size is not None:
-        from dynin_jax.envs.mjx_libero import render
         render.check_size(cfg.image_size)
 
 

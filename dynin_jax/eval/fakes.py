@@ -16,6 +16,8 @@ import time
 
 import numpy as np
 
+from dynin_jax.inference.policy import ExecutionSettings
+
 SUITE_OFFSET = {"libero_spatial": 0, "libero_object": 1, "libero_goal": 2, "libero_10": 0}
 
 
@@ -124,7 +126,6 @@ class FakePolicy:
     """act(images uint8[N, H, W, 3], instructions) -> float32[N, horizon, 7]: dim 0 = +1 for good episodes."""
 
     def __init__(self, horizon=3, execute_steps=0, image_size=16, query_ms=12.5, evals=4.0, sleep_s=0.0):
-        from dynin_jax.inference.policy import ExecutionSettings
         self.horizon, self.image_size = horizon, image_size
         self.execution = ExecutionSettings(execute_steps=execute_steps)
         self.query_ms, self.evals, self.sleep_s = query_ms, evals, sleep_s

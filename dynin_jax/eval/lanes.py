@@ -26,9 +26,14 @@ import time
 import zlib
 from typing import Any, Callable
 
+import jax
 import numpy as np
 
-from dynin_jax.eval import video as video_lib
+import dynin_jax.eval.video as video_lib
+from dynin_jax.envs.mjx_libero import perturb
+from dynin_jax.envs.mjx_libero import xp as xpl
+from dynin_jax.envs.mjx_libero.experts import Expert
+from dynin_jax.envs.mjx_libero.tasks import instructions
 
 CAMERA = "agentview"
 LOCAL_AGENTS = ("expert", "random")
@@ -61,7 +66,6 @@ def unit_hash(key: str) -> int:
 
 def episode_keys(seed: int, unit_key: str, ids: np.ndarray):
     """Per-episode reset keys: a function of (seed, unit, initial-state id) only, not of the lane layout."""
-    import jax
     base = jax.random.fold_in(jax.random.key(seed), unit_hash(unit_key))
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(np.asarray(ids, np.uint32))
 
@@ -71,7 +75,6 @@ def instruction_for(env, task, track: str | None) -> str:
     if callable(fn):
         return fn(track) if track is not None else fn()
     if track is not None:
-        from dynin_jax.envs.mjx_libero.tasks import instructions
         return instructions.get(task, track)
     return env.instruction
 
@@ -101,7 +104,6 @@ class Lane:
             if s.renderer != "auto":
                 kw["renderer"] = s.renderer
         if unit.condition.perturb:
-            from dynin_jax.envs.mjx_libero import perturb
             kw["perturb"] = perturb.parse_perturb(unit.condition.perturb)
         self.env = s.env_factory(unit.task_name, s.lane_size, **kw)
         self.unit = unit
@@ -144,8 +146,6 @@ class Lane:
         mask[slots] = True
         self.instructions = env_instructions(self.env, self.state, self.unit.condition.track, self.instruction)
         if s.local_agent == "expert":
-            from dynin_jax.envs.mjx_libero import xp as xpl
-            from dynin_jax.envs.mjx_libero.experts import Expert
             if getattr(self, "_expert_env", None) is not self.env:
                 self._expert, self._expert_env = Expert(self.env), self.env
             fresh = self._expert.reset(self.state)

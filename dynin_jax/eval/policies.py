@@ -11,8 +11,10 @@ import copy
 import dataclasses
 import time
 
+import jax
 import numpy as np
 
+from dynin_jax.envs.mjx_libero.physics.controller import env_actions_from_standard
 from dynin_jax.eval.config import EvalConfig
 from dynin_jax.inference import ACTION_PRESETS, DecodeSettings, ExecutionSettings, Policy, SpanSchedule
 from dynin_jax.inference.controller import load_controller
@@ -108,7 +110,6 @@ def _fresh(policy, group: int):
         p.last_metrics = {}
     key = getattr(policy, "_key", None)
     if key is not None and group:
-        import jax
         p._key = jax.random.fold_in(key, group)
     return p
 
@@ -150,7 +151,6 @@ def env_chunk(policy, chunk) -> np.ndarray:
     chunk = np.asarray(chunk, np.float32)
     convention = getattr(policy, "action_convention", "env")
     if convention == "standard":
-        from dynin_jax.envs.mjx_libero.physics.controller import env_actions_from_standard
         chunk = env_actions_from_standard(chunk)
     elif convention != "env":
         raise ValueError(f"policy.action_convention must be 'standard' or 'env', got {convention!r}")

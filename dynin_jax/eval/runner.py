@@ -14,15 +14,23 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures as cf
+import importlib.util
 import json
 import os
 import time
 from typing import Any, Callable
 
 import numpy as np
+from tqdm.auto import tqdm
 
-from dynin_jax.eval import config as config_lib
-from dynin_jax.eval import report
+import dynin_jax.eval.config as config_lib
+import dynin_jax.eval.policies as pol
+import dynin_jax.eval.report as report
+import dynin_jax.eval.video as video
+from dynin_jax.envs import mjx_libero
+from dynin_jax.envs.mjx_libero import perturb, tasks
+from dynin_jax.envs.mjx_libero.env import warm_warp_renderer
+from dynin_jax.envs.mjx_libero.tasks import instructions
 from dynin_jax.eval.config import EvalConfig, Unit
 from dynin_jax.eval.lanes import RunSpec
 from dynin_jax.eval.workers import make_workers
@@ -37,18 +45,15 @@ class DefaultEnvFactory:
     """mjx_libero.make (picklable, for worker processes)."""
 
     def __call__(self, task_name: str, num_envs: int, **kw):
-        from dynin_jax.envs import mjx_libero
         return mjx_libero.make(task_name, num_envs=num_envs, **kw)
 
     def check(self, cfg: EvalConfig, conds) -> None:
         """Rejects before any env is built what an env would only reject when its lane starts."""
         if cfg.impl != "warp" and cfg.renderer != "warp":
             return
-        import importlib.util
         if importlib.util.find_spec("warp") is None:
             raise ValueError("--impl warp / --renderer warp need warp-lang (pip install 'mujoco-mjx[warp]'; CUDA GPU "
                              "for speed)")
-        from dynin_jax.envs.mjx_libero import perturb
         visual = sorted({f for c in conds if c.perturb for f in ("camera", "light", "background")
                          if getattr(perturb.parse_perturb(c.perturb), f)})
         if visual:
@@ -58,7 +63,6 @@ class DefaultEnvFactory:
 
 def _unit_instructions(units) -> dict:
     """{'libero_spatial/0 [track=indirect]': text} of every unit (tasks the env registry does not know are skipped)."""
-    from dynin_jax.envs.mjx_libero import tasks
     out = {}
     for u in units:
         try:
@@ -66,7 +70,6 @@ def _unit_instructions(units) -> dict:
         except (KeyError, ValueError):
             continue
         if u.condition.track is not None:
-            from dynin_jax.envs.mjx_libero.tasks import instructions
             text = instructions.get(task, u.condition.track)
         else:
             text = task.instruction
@@ -105,7 +108,6 @@ class _Progress:
         self.bars = {}
         if not cfg.progress:
             return
-        from tqdm.auto import tqdm
         suites = list(dict.fromkeys(u.suite for u in units))
         for pos, suite in enumerate(suites):
             us = [u for u in units if u.suite == suite]
@@ -175,14 +177,11 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
         if hasattr(env_factory, "check"):
             env_factory.check(cfg, conds)
         if cfg.videos:
-            from dynin_jax.eval import video
             video.check_writer()
         if remote and policy is None:
-            from dynin_jax.eval.policies import load_policy
-            policy = load_policy(cfg)
+            policy = pol.load_policy(cfg)
         execute_steps, image_size = 1, cfg.image_size or 128
         if remote:
-            from dynin_jax.eval import policies as pol
             execute_steps = pol.policy_execute_steps(policy, cfg.execute_steps)
             want = pol.policy_image_size(policy)
             if cfg.image_size is not None and cfg.image_size != want:
@@ -223,7 +222,6 @@ def run_evaluation(cfg: EvalConfig, *, env_factory: Callable | None = None, poli
         lanes_at, ngroups, nworkers = layout(num_lanes, cfg.groups, cfg.workers)
         per_worker = [[i for i, (_, w) in enumerate(lanes_at) if w == k] for k in range(nworkers)]
         if cfg.worker_kind == "process" and cfg.renderer == "warp" and isinstance(env_factory, DefaultEnvFactory):
-            from dynin_jax.envs.mjx_libero.env import warm_warp_renderer
             warm_warp_renderer(pending[0].task_name, spec.image_size)
         workers = make_workers(cfg.worker_kind, spec, per_worker)
         try:
@@ -280,7 +278,6 @@ def _run_local(lanes_at, workers, pending, finish, progress, timing, deadline_un
 
 def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progress, execute_steps, timing,
                 deadline_unix=0.0):
-    from dynin_jax.eval.policies import PolicyDriver
     queue = collections.deque(pending)
     lanes: list[_LaneView] = []
     rows = [0] * ngroups
@@ -293,7 +290,7 @@ def _run_remote(spec, policy, lanes_at, ngroups, workers, pending, finish, progr
         for n in sorted(set(rows)):
             policy.warmup(n)
         timing["warmup_s"] = time.perf_counter() - t0
-    driver = PolicyDriver(policy, ngroups, execute_steps)
+    driver = pol.PolicyDriver(policy, ngroups, execute_steps)
     futures: dict[int, cf.Future] = {}
     size = spec.image_size
 
