@@ -6,7 +6,8 @@
     demo_shards.py                           expert demos (mjx_libero Demo records) <-> MCAP shards
     shard_format/_writer/_reader/_verify.py  the shard format's checksums, writer, thread-safe reader, verify
     cli.py                                   one-line `prog: error: ...` exits of the data CLIs
-    rotation.py                              balanced distributed rotation (SPEC §6)
+    sources.py                               a mixture's sources and their episodes (SourceIndex)
+    rotation.py, rank_stream.py              balanced distributed rotation (SPEC §6): the plan, per-rank streams
     pipeline.py, images.py                   Grain pipeline: rotation streams -> decoded, tokenized samples
     episodes.py, synthetic.py, samples.py    in-memory episodes and the generated tiny data
     rlds_writer.py, synthetic_oxe.py         RLDS writing and the generated multi-source OXE set

@@ -1,7 +1,7 @@
 """Grain input pipeline over MCAP shards: per-rank rotation records -> episodes -> per-objective samples
 -> image decode -> resize / augment -> tokens -> fixed-layout batches.
 
-    shard root (convert's OUT)  ->  index_sources (episode counts from manifests, no image read)
+    shard root (convert's OUT)  ->  sources.index_sources (episode counts from manifests, no image read)
     RotationPlan per objective kind  ->  RankStream per (objective, rank): position -> SampleRef
     SampleBuilder: SampleRef -> example dict of global token ids (the input of objectives.serialize):
         PO  image V_t, instruction, actions a[t:t+H] (tokens) + action_norm, goal_image V_T
@@ -25,79 +25,27 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import json
-import os
 import threading
 import zlib
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+from absl import flags
 
 from dynin_jax.data import images as image_codec
-from dynin_jax.data.mcap_shards import ShardReader, list_shards
-from dynin_jax.data.rotation import (KIND_OF_OBJECTIVE, RankStream, RotationPlan, SampleRef, SourceIndex,
-                                     read_mixture)
-from dynin_jax.data.stats import load_stats
+from dynin_jax.data.mcap_shards import ShardReader
+from dynin_jax.data.rank_stream import RankStream, SampleRef
+from dynin_jax.data.rotation import KIND_OF_OBJECTIVE, RotationPlan
+from dynin_jax.data.sources import SourceIndex, index_sources, load_mixture, load_source_stats
+from dynin_jax.data.transforms import REGISTRY_PATH, load_registry
 from dynin_jax.tokenizers.action import ActionStats, normalize_with_stats, tokenize_with_stats
 from dynin_jax.tokens import TokenSpace
 
 OBJECTIVES = ("po", "wm", "gp", "tu")
-MANIFEST = "manifest.json"
 
 
 def _tag(text: str) -> int:
     return zlib.crc32(text.encode())
-
-
-# ---- sources ---------------------------------------------------------------------------------------
-def load_mixture(mixture: "str | Mapping[str, float]", shard_root: str | None = None) -> dict[str, float]:
-    """{source: weight} from a mixture file ({'sources': [{'name', 'weight'}]}) or a mapping. With
-    `shard_root`, sources that have no converted shards there are dropped (and must not all be)."""
-    if isinstance(mixture, str):
-        weights = read_mixture(mixture)
-    else:
-        weights = {k: float(v) for k, v in mixture.items()}
-    if shard_root is not None:
-        present = {k: v for k, v in weights.items() if os.path.isdir(os.path.join(shard_root, k))}
-        if not present:
-            raise FileNotFoundError(f"none of the {len(weights)} mixture sources has shards under {shard_root} "
-                                    f"(expected {shard_root}/<source>/; run python -m dynin_jax.data.convert)")
-        weights = present
-    return weights
-
-
-def index_sources(shard_root: str, weights: Mapping[str, float]) -> list[SourceIndex]:
-    """Episode counts of every source (from manifest.json; shards are opened only when it lacks them)."""
-    out = []
-    for name in sorted(weights):
-        d = os.path.join(shard_root, name)
-        paths, steps, shard, local = [], [], [], []
-        man = os.path.join(d, MANIFEST)
-        entries = None
-        if os.path.exists(man):
-            with open(man) as f:
-                m = json.load(f)
-            if all("episode_steps" in s for s in m.get("shards", [])):
-                entries = [(os.path.join(d, s["file"]), s["episode_steps"]) for s in m["shards"]]
-        if entries is None:
-            entries = []
-            for p in list_shards(d):
-                with ShardReader(p) as sh:
-                    entries.append((p, [e.num_steps for e in sh.episodes]))
-        for i, (p, lens) in enumerate(entries):
-            paths.append(p)
-            steps += lens
-            shard += [i] * len(lens)
-            local += list(range(len(lens)))
-        if not paths:
-            raise FileNotFoundError(f"source {name!r}: no shards in {d}")
-        out.append(SourceIndex(name, float(weights[name]), np.asarray(steps, np.int64),
-                               np.asarray(shard, np.int32), np.asarray(local, np.int32), tuple(paths)))
-    return out
-
-
-def load_source_stats(shard_root: str, names: Sequence[str]) -> dict[str, ActionStats]:
-    return {n: load_stats(os.path.join(shard_root, n)) for n in names}
 
 
 # ---- samples ---------------------------------------------------------------------------------------
@@ -361,7 +309,6 @@ class ShardPipeline:
 
 def _parse_absl_flags() -> None:
     """mp_prefetch reads absl flags; outside absl.app.run they are unparsed (jax_stack.md §7)."""
-    from absl import flags
     if not flags.FLAGS.is_parsed():
         flags.FLAGS.mark_as_parsed()
 
@@ -374,7 +321,6 @@ def build_pipeline(shard_root: str, mixture: "str | Mapping[str, float]", *, enc
                    num_records=None, block=1, window=4096, threads=0, workers=0, prefetch=2,
                    registry_path: str | None = None) -> ShardPipeline:
     """Everything from a shard root and a mixture: indexes, statistics, plans, builder, pipeline."""
-    from dynin_jax.data.transforms import REGISTRY_PATH, load_registry
     weights = load_mixture(mixture, shard_root)
     sources = index_sources(shard_root, weights)
     stats = load_source_stats(shard_root, [s.name for s in sources])

@@ -18,7 +18,10 @@ For one objective kind ("transitions" for PO/WM, "trajectories" for TU/GP):
    starts stratified over the episode; samples are shuffled inside windows of `window` positions.
 
 Everything is a pure function of (seed, epoch, rank, position), so a stream resumes mid-epoch from its
-position alone (`RankStream.state` / `RankStream.from_state`) and never needs replay.
+position alone (`RankStream.state` / `RankStream.position_of`) and never needs replay.
+
+Here: the plan (steps 1-5, and the counts of 6). The sources it starts from (mixture, `SourceIndex`) are in
+sources.py; `RankEpoch` / `RankStream`, which walk a plan position by position, in rank_stream.py.
 
 Report: `python -m dynin_jax.data.rotation report --shards ROOT` (or `--registry-counts` for the
 default mixture at registry sizes) prints the partition table and the group masses.
@@ -27,83 +30,31 @@ default mixture at registry sizes) prints the partition table and the group mass
 from __future__ import annotations
 
 import argparse
-import bisect
 import dataclasses
-import json
 import os
 import sys
-import threading
 import zlib
 from typing import Iterable, Sequence
 
 import numpy as np
 
 from dynin_jax.data.cli import fail
+from dynin_jax.data.rank_stream import RankEpoch, RankStream, SampleRef, keyed_rng
 from dynin_jax.data.shard_format import ShardError
+from dynin_jax.data.sources import KINDS, RotationError, SourceIndex, index_sources, load_mixture, read_mixture
 from dynin_jax.data.transforms import REGISTRY_PATH, TransformError, load_registry
 from dynin_jax.io.names import did_you_mean
 
-KINDS = ("transitions", "trajectories")
+# re-exported: the plan's inputs (sources.py) and the streams that walk it (rank_stream.py)
+__all__ = ["KINDS", "KIND_OF_OBJECTIVE", "RankEpoch", "RankStream", "Record", "RotationError", "RotationPlan",
+           "SampleRef", "SourceIndex", "balance_groups", "main", "read_mixture", "registry_sources", "report"]
+
 KIND_OF_OBJECTIVE = {"po": "transitions", "wm": "transitions", "tu": "trajectories", "gp": "trajectories"}
 PAPER_STEPS_PER_TRAJECTORY = 65_217_081 / 1_332_985  # paper §4.1 totals (registry planning mode)
 
 
-class RotationError(ValueError):
-    """A mixture or plan that cannot be made from the given sources."""
-
-
-def read_mixture(path: str) -> dict[str, float]:
-    """{source: weight} of a mixture file ({'sources': [{'name', 'weight'}]})."""
-    with open(path) as f:
-        try:
-            doc = json.load(f)
-        except json.JSONDecodeError as e:
-            raise RotationError(f"mixture {path}: invalid JSON ({e})") from e
-    try:
-        return {str(m["name"]): float(m["weight"]) for m in doc["sources"]}
-    except (KeyError, TypeError, ValueError) as e:
-        raise RotationError(f"mixture {path}: expected {{'sources': [{{'name': ..., 'weight': ...}}]}} "
-                            f"({type(e).__name__}: {e})") from e
-
-
-def _rng(*key) -> np.random.Generator:
-    return np.random.default_rng([int(k) & 0xFFFFFFFF for k in key])
-
-
 def _tag(text: str) -> int:
     return zlib.crc32(text.encode())
-
-
-@dataclasses.dataclass(frozen=True)
-class SourceIndex:
-    """Episodes of one source. steps: int64[E] RLDS steps per episode (T_a = steps - 1 transitions);
-    shard: int32[E] index into shard_paths; local: int32[E] episode index inside that shard."""
-
-    name: str
-    weight: float
-    steps: np.ndarray
-    shard: np.ndarray
-    local: np.ndarray
-    shard_paths: tuple[str, ...] = ()
-
-    def __post_init__(self):
-        if self.weight < 0:
-            raise RotationError(f"source {self.name!r}: weight {self.weight} must be >= 0")
-        if not (len(self.steps) == len(self.shard) == len(self.local)):
-            raise ValueError(f"source {self.name!r}: steps/shard/local lengths differ")
-
-    @property
-    def num_episodes(self) -> int:
-        return len(self.steps)
-
-    def usable(self, kind: str, horizon: int) -> np.ndarray:
-        """int64[E] N per episode: transitions (T_a, 0 when T_a < horizon) or trajectories (0/1)."""
-        t_a = np.asarray(self.steps, np.int64) - 1
-        if kind == "transitions":
-            return np.where(t_a >= horizon, t_a, 0)
-        if kind == "trajectories":
-            return (t_a >= 1).astype(np.int64)
-        raise ValueError(f"kind={kind!r}; expected one of {KINDS}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,15 +68,6 @@ class Record:
     start: int
     stop: int
     mass: float
-
-
-@dataclasses.dataclass(frozen=True)
-class SampleRef:
-    """One sample: episode `episode` of source index `source`, start step `t` (0 for trajectories)."""
-
-    source: int
-    episode: int
-    t: int
 
 
 def balance_groups(masses: Sequence[float], num_groups: int, max_iters: int = 10_000) -> list[list[int]]:
@@ -262,7 +204,7 @@ class RotationPlan:
                 records.append(Record(len(records), si, k, len(ranges), a, b, float(m[a:b].sum())))
         groups = balance_groups([r.mass for r in records], num_groups)
         records, groups = _split_to_balance(records, groups, per_ep, tolerance)
-        rng = _rng(seed, _tag("lanes"), _tag(kind))
+        rng = keyed_rng(seed, _tag("lanes"), _tag(kind))
         return cls(sources, kind, horizon, records, groups, seed, tuple(int(x) for x in rng.permutation(num_groups)),
                    tuple(int(x) for x in rng.permutation(num_groups)))
 
@@ -309,7 +251,8 @@ class RotationPlan:
         lane, j, n_lane = self.lane_of(rank, num_ranks, self.num_groups)
         group = self.lane_group(lane, epoch)
         blocks = self.group_blocks(group, block)
-        order = _rng(self.seed, _tag(stream), _tag(self.kind), epoch, lane, _tag("blocks")).permutation(len(blocks))
+        order = keyed_rng(self.seed, _tag(stream), _tag(self.kind), epoch, lane,
+                          _tag("blocks")).permutation(len(blocks))
         mine = [blocks[i] for i in order[j::n_lane]]
         usable = self.usable()
 
@@ -321,125 +264,12 @@ class RotationPlan:
         n = cat([usable[s][a:b] for s, a, b in mine], np.int64)
         steps = cat([self.sources[s].steps[a:b] for s, a, b in mine], np.int64)
         w = cat([np.full(b - a, self.sources[s].weight) for s, a, b in mine], np.float64)
-        u = _rng(self.seed, _tag(stream), _tag(self.kind), epoch, rank, _tag("counts")).random(len(src))
+        u = keyed_rng(self.seed, _tag(stream), _tag(self.kind), epoch, rank, _tag("counts")).random(len(src))
         counts = np.floor(w * n + u).astype(np.int64) * (n > 0)
         keep = counts > 0
         src, ep, counts, steps = src[keep], ep[keep], counts[keep], steps[keep]
         return RankEpoch(epoch, rank, group, src, ep, counts, steps - 1 - self.horizon,
                          self.kind, window, (self.seed, _tag(stream), _tag(self.kind), epoch, rank))
-
-
-@dataclasses.dataclass
-class RankEpoch:
-    """The samples of one rank in one virtual epoch: episode-major, shuffled inside windows.
-
-    last_start: int64[n] the largest valid start step per episode (T_a - horizon; transitions)."""
-
-    epoch: int
-    rank: int
-    group: int
-    source: np.ndarray
-    episode: np.ndarray
-    counts: np.ndarray
-    last_start: np.ndarray
-    kind: str
-    window: int
-    key: tuple
-
-    def __post_init__(self):
-        self.cum = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
-        self._win: tuple[int, np.ndarray, np.ndarray] | None = None
-
-    def __len__(self) -> int:
-        return int(self.cum[-1])
-
-    def _window(self, b: int):
-        win = self._win  # one read: another thread may swap the cached window meanwhile
-        if win is None or win[0] != b:
-            size = min(self.window, len(self) - b * self.window)
-            rng = _rng(*self.key, b)
-            win = self._win = (b, rng.permutation(size), rng.random(size))
-        return win
-
-    def __getitem__(self, p: int) -> SampleRef:
-        if not 0 <= p < len(self):
-            raise IndexError(f"position {p} outside epoch {self.epoch} of rank {self.rank} (length {len(self)})")
-        b, o = divmod(p, self.window)
-        _, perm, u = self._window(b)
-        q = b * self.window + int(perm[o])
-        i = int(np.searchsorted(self.cum, q, side="right") - 1)
-        k = q - int(self.cum[i])
-        t = 0
-        if self.kind == "transitions":  # stratified: the k-th of c samples falls in the k-th stratum
-            c, n = int(self.counts[i]), int(self.last_start[i]) + 1
-            t = min(n - 1, int((k + u[o]) * n / c))
-        return SampleRef(int(self.source[i]), int(self.episode[i]), t)
-
-
-class RankStream:
-    """The endless sample stream of one rank: virtual epochs back to back; position -> SampleRef."""
-
-    def __init__(self, plan: RotationPlan, rank: int, num_ranks: int, *, stream: str = "", block: int = 1,
-                 window: int = 4096, cache: int = 2):
-        RotationPlan.lane_of(rank, num_ranks, plan.num_groups)
-        self.plan, self.rank, self.num_ranks = plan, rank, num_ranks
-        self.stream, self.block, self.window, self.cache = stream, block, window, cache
-        self._starts = [0]  # start position of epoch e = _starts[e]
-        self._epochs: dict[int, RankEpoch] = {}
-        self._lock = threading.RLock()  # Grain reader threads share one stream
-
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        del d["_lock"]
-        return d
-
-    def __setstate__(self, d):
-        self.__dict__.update(d)
-        self._lock = threading.RLock()
-
-    def epoch(self, e: int) -> RankEpoch:
-        with self._lock:
-            ep = self._epochs.get(e)
-            if ep is None:
-                if len(self._epochs) >= self.cache:
-                    self._epochs.pop(min(self._epochs))
-                ep = self._epochs[e] = self.plan.rank_epoch(e, self.rank, self.num_ranks, stream=self.stream,
-                                                            block=self.block, window=self.window)
-            return ep
-
-    def _extend_to(self, position: int) -> None:
-        with self._lock:
-            self._extend_locked(position)
-
-    def _extend_locked(self, position: int) -> None:
-        empty = 0
-        while self._starts[-1] <= position:
-            n = len(self.epoch(len(self._starts) - 1))
-            empty = empty + 1 if n == 0 else 0
-            if empty > 2 * self.plan.num_groups:
-                raise ValueError(f"rank {self.rank} of {self.num_ranks} gets no samples in "
-                                 f"{empty} consecutive epochs: too many ranks for the data?")
-            self._starts.append(self._starts[-1] + n)
-
-    def state(self, position: int) -> dict[str, int]:
-        """{'epoch', 'offset', 'position'}: where `position` falls (small, JSON-able)."""
-        self._extend_to(position)
-        e = bisect.bisect_right(self._starts, position) - 1
-        return {"epoch": e, "offset": position - self._starts[e], "position": position}
-
-    def position_of(self, state: dict[str, int]) -> int:
-        """Inverse of `state` (resume from a stored {'epoch', 'offset'})."""
-        e, off = int(state["epoch"]), int(state["offset"])
-        self._extend_to(self._starts[-1])
-        while len(self._starts) <= e + 1:
-            self._extend_to(self._starts[-1])
-        if off >= self._starts[e + 1] - self._starts[e]:
-            raise ValueError(f"offset {off} beyond epoch {e} of rank {self.rank}")
-        return self._starts[e] + off
-
-    def __getitem__(self, position: int) -> SampleRef:
-        s = self.state(position)
-        return self.epoch(s["epoch"])[s["offset"]]
 
 
 # ---- report -------------------------------------------------------------------------------------
@@ -477,7 +307,6 @@ def registry_sources(mixture_path: str, registry_path: str, kind: str) -> list[S
 
 def main(argv: Iterable[str] | None = None) -> int:
     """Prints the plan; bad arguments or data end with one line `prog: error: ...` and rc 2."""
-    from dynin_jax.data.pipeline import index_sources, load_mixture  # pipeline imports this module
     default_mix = os.path.join(os.path.dirname(REGISTRY_PATH), "stage1_mixture.json")
     p = argparse.ArgumentParser(prog="python -m dynin_jax.data.rotation")
     sub = p.add_subparsers(dest="cmd", required=True)

@@ -19,8 +19,8 @@ import numpy as np
 
 from dynin_jax.data import images as image_codec
 from dynin_jax.data.mcap_shards import ShardReader
-from dynin_jax.data.pipeline import index_sources, load_mixture, load_source_stats
 from dynin_jax.data.samples import TokenizedEpisode
+from dynin_jax.data.sources import index_sources, load_mixture, load_source_stats
 from dynin_jax.data.transforms import REGISTRY_PATH, load_registry
 from dynin_jax.tokenizers.action import ActionStats
 

@@ -24,6 +24,7 @@ from typing import Sequence
 import numpy as np
 
 from dynin_jax.data import images as image_codec
+from dynin_jax.data.convert import convert_source
 from dynin_jax.data.episodes import Episode
 from dynin_jax.data.rlds_writer import episode_tree, image_leaf, tensor_leaf, text_leaf, write_rlds
 from dynin_jax.data.synthetic import generate_episode
@@ -166,8 +167,6 @@ def ensure_synthetic_shards(shard_root: str, *, num_episodes: int, image_size: i
     into `shard_root/<source>/` (the same converter real OXE goes through), plus a `pipeline.json` that
     weights the four sources equally. Idempotent: a finished root (marker file with the same settings)
     is reused; an interrupted one resumes per shard."""
-    from dynin_jax.data.convert import convert_source
-
     settings = {"num_episodes": num_episodes, "image_size": image_size, "num_steps": num_steps, "seed": seed,
                 "sources": list(sources)}
     marker = os.path.join(shard_root, READY)
