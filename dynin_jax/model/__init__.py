@@ -2,6 +2,7 @@
 
 from dynin_jax.model.config import PRESETS, ModelConfig
 from dynin_jax.model.kv_cache import KVCache, take_positions
+from dynin_jax.model.kv_forward import forward_into_cache, forward_with_context, forward_with_kv
 from dynin_jax.model.partitioning import activation_sharding, constrain, logical_to_spec
 from dynin_jax.model.remat import REMAT_POLICIES
 from dynin_jax.model.transformer import (
@@ -11,9 +12,6 @@ from dynin_jax.model.transformer import (
     apply,
     count_params,
     final_hidden,
-    forward_into_cache,
-    forward_with_context,
-    forward_with_kv,
     fuse_projections,
     head_kernel_slice,
     init,

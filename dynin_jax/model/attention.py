@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dynin_jax.model.cache_attention import CacheAttentionBlocks, cache_attention
+
 
 def dot_product_attention(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Array,
                           valid_mask_bl: jax.Array | None, impl: str = "xla") -> jax.Array:
@@ -135,7 +137,6 @@ def is_pallas(impl: str) -> bool:
 
 def pallas_blocks(impl: str):
     """The tiling an impl string "pallas" / "pallas:<blocks>" names -> CacheAttentionBlocks (ValueError if bad)."""
-    from dynin_jax.model.cache_attention import CacheAttentionBlocks
     if not is_pallas(impl):
         raise ValueError(f"attention impl={impl!r} is not 'pallas' or 'pallas:<blocks>'")
     return CacheAttentionBlocks.parse(impl[len("pallas:"):]) if impl != "pallas" else CacheAttentionBlocks()
@@ -146,7 +147,6 @@ def attention_over_layer_cache(q_btnh: jax.Array, k_all: jax.Array, v_all: jax.A
     """`attention_over_cache` over layer `index` (int or traced int32) of a whole cache [L, B, S, N, H].
     The Pallas kernel reads the layer in place; the others take the layer's slice first."""
     if is_pallas(impl):
-        from dynin_jax.model.cache_attention import cache_attention
         valid = None if key_valid_bs is None else key_valid_bs.astype(bool)
         return cache_attention(q_btnh, k_all, v_all, valid, layer=index, blocks=pallas_blocks(impl))
     k_l = jax.lax.dynamic_index_in_dim(k_all, index, keepdims=False)
@@ -169,7 +169,7 @@ def attention_over_cache(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Array
     valid = None if key_valid_bs is None else key_valid_bs.astype(bool)
     if is_pallas(impl):
         return attention_over_layer_cache(q_btnh, k_bsnh[None], v_bsnh[None], 0, valid, impl)
-    if impl == "cudnn":
+    if impl == "cudnn":  # a private jax module, imported here so that only this path depends on its location
         from jax._src.cudnn.fused_attention_stablehlo import MaskType
         from jax._src.cudnn.fused_attention_stablehlo import dot_product_attention as cudnn_attention
         b, t = q_btnh.shape[:2]

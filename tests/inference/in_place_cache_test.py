@@ -13,7 +13,7 @@ import pytest
 from dynin_jax import model as model_lib
 from dynin_jax.inference import DecodeSettings, fused_decode_params, make_decoder, model_backbone
 from dynin_jax.inference.backbone import GPU_CACHE_KERNEL, cached_step_attention
-from dynin_jax.model.transformer import row_runs
+from dynin_jax.model.kv_forward import row_runs
 
 from inference_fakes import NUM_BINS, PO_GOAL, SPACE, model_reference_backbone, po_goal_query
 
