@@ -22,10 +22,13 @@ from typing import Any
 
 import jax
 import numpy as np
+from safetensors.numpy import load_file
 
 from dynin_jax.tokenizers.vision import lfq
+from dynin_jax.tokenizers.vision.checkpoint_io import save_params_checkpoint
 from dynin_jax.tokenizers.vision.magvit import abstract_params
 from dynin_jax.tokenizers.vision.magvit_config import MagvitConfig
+from dynin_jax.tokens import TokenSpace
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +133,6 @@ def _import_torch(what: str):
 
 
 def _load_safetensors(path: str) -> dict[str, np.ndarray]:
-    from safetensors.numpy import load_file
     try:
         return load_file(path)
     except (TypeError, ValueError):  # bf16 has no numpy dtype: read through torch
@@ -259,9 +261,6 @@ def import_magvit(hf_dir: str, out_dir: str, *, cfg: MagvitConfig | None = None,
     `MagvitConfig.upstream()`); `space` (a TokenSpace, stored with the checkpoint) defaults to
     `TokenSpace.dynin_omni()`. Returns the checkpoint meta.
     """
-    from dynin_jax.tokenizers.vision.checkpoint_io import save_params_checkpoint
-    from dynin_jax.tokens import TokenSpace
-
     weights = find_weights_file(hf_dir)
     state = load_torch_state(weights)
     cfg = cfg or infer_config(state)
