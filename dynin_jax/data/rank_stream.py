@@ -1,8 +1,8 @@
 """Walking a rotation plan (rotation.py): the samples of one rank, epoch by epoch, as positions.
 
 `RankEpoch` holds one rank's samples of one virtual epoch (episode-major, shuffled inside windows; PO/WM
-start steps stratified over the episode); `RankStream` puts the epochs back to back, so position p of a
-rank is a pure function of (seed, stream, kind, p) and a stream resumes from `{'epoch', 'offset'}` alone.
+start steps stratified over the episode); `RankStream` puts the epochs back to back, so the sample at position
+p is a pure function of (plan, stream name, rank, p) and a stream resumes from `{'epoch', 'offset'}` alone.
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@
     forward_with_context  T positions attending to a cached context of C others plus themselves
     forward_into_cache    the same with the T positions' rows already in the cache, written in place
 
-Each equals the plain forward (`transformer.final_hidden`) on the rows it returns.
+Given a context cached from the same sequence, each equals the plain forward (`transformer.final_hidden`) on
+the rows it returns.
 """
 
 from __future__ import annotations
