@@ -1,5 +1,6 @@
-"""The training loop: init (or resume), micro-steps with their objective multisets, optimizer updates,
-logging and checkpoints. `run(cfg, workdir)` is what `train.py` calls.
+"""The policy trainer: init (or resume), micro-steps with their objective multisets, optimizer updates; the loop
+itself (logging, checkpoints, time limit, progress) is train/skeleton.py. `run(cfg, workdir)` is what `train.py`
+calls.
 
 One optimizer update = `optim.accum_steps` micro-steps; micro-step n holds the multiset A_n =
 schedule.at(n); each request in it is one micro-batch of its objective, weighted lambda_o / |A_n|
@@ -20,7 +21,6 @@ import numpy as np
 from dynin_jax import model as model_lib
 from dynin_jax.io.checkpoint import Checkpointer, CheckpointError, policy_meta, resolve_weights_path
 from dynin_jax.io.files import atomic_json
-from dynin_jax.io.metrics import MetricsWriter
 from dynin_jax.objectives import Objective, ObjectiveSchedule, make_layouts, mixture_loss
 from dynin_jax.objectives.policy_spec import PolicySpec
 from dynin_jax.train import sharding as sh
@@ -29,6 +29,7 @@ from dynin_jax.train.config import FIT_UPDATES, TrainConfig
 from dynin_jax.train.data_feed import BatchFeed, build_feed
 from dynin_jax.train.device_feed import DeviceFeed
 from dynin_jax.train.optimizer import learning_rate_schedule, make_optimizer
+from dynin_jax.train.skeleton import Cadence, Loop, Progress, Tick
 from dynin_jax.train.step import LossSettings, make_apply_fn, make_grad_fn, without_full_attn_mask, zero_grads
 
 log = logging.getLogger("dynin_jax.train")
@@ -235,6 +236,70 @@ def _write_config(cfg: TrainConfig, workdir: str) -> None:
     atomic_json(os.path.join(workdir, "config.json"), cfg.to_dict(), indent=2)
 
 
+class _PolicySteps:
+    """The policy trainer's step / row / save for the loop skeleton, and `run.fit_steps_to_s`: the first run
+    times updates FIT_UPDATES[0]..FIT_UPDATES[1] and sets the cosine horizon (= max_steps) to fill its time."""
+
+    def __init__(self, trainer: Trainer, state: TrainState, workdir: str):
+        self.trainer, self.state, self.workdir = trainer, state, workdir
+        cfg = trainer.cfg
+        self.tokens_per_update = sum(
+            trainer.layouts[o].length for a in range(cfg.optim.accum_steps)
+            for o in trainer.schedule.at(a)) * cfg.data.batch_size
+        self.window = MetricsWindow({o: cfg.objectives.lambda_of(o) for o in Objective},
+                                    cfg.objectives.bin_mae_beta)
+        self.fitting = cfg.run.fit_steps_to_s > 0  # a fresh run, or one stopped before it fitted its horizon
+        self.fit_window = (state.step + FIT_UPDATES[0], state.step + FIT_UPDATES[1])
+        if self.fitting and self.fit_window[1] > cfg.optim.warmup_steps:
+            log.warning("run.fit_steps_to_s: fitting at update %d, after the warm-up's %d: the updates since used "
+                        "the horizon %d", self.fit_window[1], cfg.optim.warmup_steps, cfg.optim.total_steps)
+        self.t_fit = None
+        self.loop: Loop | None = None
+
+    def step(self, _: int) -> None:
+        self.state, step_metrics = self.trainer.train_step(self.state)
+        self.window.add(step_metrics)
+        if self.fitting and self.state.step in self.fit_window:
+            self._fit()
+
+    def _fit(self) -> None:
+        cfg, state = self.trainer.cfg, self.state
+        jax.block_until_ready(state.params)
+        if state.step == self.fit_window[0]:
+            self.t_fit = time.perf_counter()
+            return
+        total = fitted_steps(cfg.run.fit_steps_to_s - self.loop.elapsed_s(),
+                             (time.perf_counter() - self.t_fit) / (self.fit_window[1] - self.fit_window[0]),
+                             state.step)
+        if total <= cfg.optim.warmup_steps:  # the warm-up already ran on: it has to finish
+            log.warning("run.fit_steps_to_s=%s leaves %d updates, fewer than the %d of the warm-up; training runs "
+                        "%d", cfg.run.fit_steps_to_s, total, cfg.optim.warmup_steps, cfg.optim.warmup_steps + 1)
+            total = cfg.optim.warmup_steps + 1
+        log.info("run.fit_steps_to_s=%s: %d updates (cosine horizon and max_steps)", cfg.run.fit_steps_to_s, total)
+        self.trainer.set_schedule(total, max(1, -(-total // 4)))
+        self.fitting = False
+        _write_config(self.trainer.cfg, self.workdir)
+        self.loop.set_horizon(self.trainer.cfg.run.max_steps, self.trainer.cfg.run.save_every)
+
+    def row(self, tick: Tick) -> dict[str, Any] | None:
+        if not tick.log:
+            return None
+        metrics = self.window.mean()
+        dt = tick.step_time_s()
+        loss_terms = [float(v) for k, v in metrics.items() if k.endswith("/loss")]
+        if not all(np.isfinite(loss_terms)):
+            raise FloatingPointError(f"non-finite loss at step {tick.step}: {metrics}")
+        metrics.update(step_time_s=dt, tokens_per_s=self.tokens_per_update / max(dt, 1e-9))
+        return metrics
+
+    def save(self, _: int) -> None:
+        self.trainer.save(self.state)
+
+
+def _loss_postfix(row: dict[str, Any]) -> dict[str, str]:
+    return {k.replace("/loss", ""): f"{v:.3f}" for k, v in row.items() if k.endswith("/loss")}
+
+
 def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
     """Train until `run.max_steps` optimizer updates; returns the last logged metrics."""
     os.makedirs(workdir, exist_ok=True)
@@ -244,79 +309,11 @@ def run(cfg: TrainConfig, workdir: str) -> dict[str, Any]:
     _write_config(cfg, workdir)
     n_params = model_lib.count_params(state.params)
     log.info("model %s: %.2fM params; mesh %s", cfg.model.preset, n_params / 1e6, dict(trainer.mesh.shape))
-    writer = MetricsWriter(workdir, tensorboard=cfg.run.tensorboard and jax.process_index() == 0)
-    tokens_per_update = sum(
-        trainer.layouts[o].length for a in range(cfg.optim.accum_steps)
-        for o in trainer.schedule.at(a)) * cfg.data.batch_size
-    bar = None
-    if cfg.run.progress and jax.process_index() == 0:
-        from tqdm import tqdm
-        bar = tqdm(total=cfg.run.max_steps, initial=state.step, desc="train", unit="step",
-                   dynamic_ncols=True)
-    last: dict[str, Any] = {}
-    window = MetricsWindow({o: cfg.objectives.lambda_of(o) for o in Objective},
-                           cfg.objectives.bin_mae_beta)
-    t0 = t_start = time.perf_counter()
-    save_s = 0.0
-    fitting = cfg.run.fit_steps_to_s > 0  # a fresh run, or one stopped before it fitted its horizon
-    fit_window = (state.step + FIT_UPDATES[0], state.step + FIT_UPDATES[1])
-    if fitting and fit_window[1] > cfg.optim.warmup_steps:
-        log.warning("run.fit_steps_to_s: fitting at update %d, after the warm-up's %d: the updates since used the "
-                    "horizon %d", fit_window[1], cfg.optim.warmup_steps, cfg.optim.total_steps)
-    t_fit = None
-    try:
-        while state.step < cfg.run.max_steps:
-            state, step_metrics = trainer.train_step(state)
-            window.add(step_metrics)
-            if fitting and state.step in fit_window:
-                jax.block_until_ready(state.params)
-                if state.step == fit_window[0]:
-                    t_fit = time.perf_counter()
-                else:
-                    total = fitted_steps(cfg.run.fit_steps_to_s - (time.perf_counter() - t_start),
-                                         (time.perf_counter() - t_fit) / (fit_window[1] - fit_window[0]),
-                                         state.step)
-                    if total <= cfg.optim.warmup_steps:  # the warm-up already ran on: it has to finish
-                        log.warning("run.fit_steps_to_s=%s leaves %d updates, fewer than the %d of the warm-up; "
-                                    "training runs %d", cfg.run.fit_steps_to_s, total, cfg.optim.warmup_steps,
-                                    cfg.optim.warmup_steps + 1)
-                        total = cfg.optim.warmup_steps + 1
-                    log.info("run.fit_steps_to_s=%s: %d updates (cosine horizon and max_steps)",
-                             cfg.run.fit_steps_to_s, total)
-                    trainer.set_schedule(total, max(1, -(-total // 4)))
-                    cfg, fitting = trainer.cfg, False
-                    _write_config(cfg, workdir)
-                    if bar is not None:
-                        bar.total = total
-                        bar.refresh()
-            if state.step % cfg.run.log_every == 0 or state.step == cfg.run.max_steps:
-                n_steps = window.steps
-                metrics = window.mean()
-                dt = (time.perf_counter() - t0) / n_steps
-                loss_terms = [float(v) for k, v in metrics.items() if k.endswith("/loss")]
-                if not all(np.isfinite(loss_terms)):
-                    raise FloatingPointError(f"non-finite loss at step {state.step}: {metrics}")
-                metrics.update(step_time_s=dt, tokens_per_s=tokens_per_update / max(dt, 1e-9))
-                last = writer.write(state.step, metrics)
-                if bar is not None:
-                    bar.set_postfix({k.replace("/loss", ""): f"{v:.3f}" for k, v in metrics.items()
-                                     if k.endswith("/loss")})
-                t0 = time.perf_counter()
-            out_of_time = ((cfg.run.time_limit_s > 0 and time.perf_counter() - t_start >= cfg.run.time_limit_s)
-                           or (cfg.run.deadline_unix > 0 and time.time() + save_s >= cfg.run.deadline_unix))
-            if state.step % cfg.run.save_every == 0 or state.step == cfg.run.max_steps or out_of_time:
-                t_save = time.perf_counter()
-                trainer.save(state)
-                save_s = max(save_s, time.perf_counter() - t_save)  # a deadline leaves room for the final save
-            if bar is not None:
-                bar.update(1)
-            if out_of_time:
-                log.info("time limit (run.time_limit_s=%s, run.deadline_unix=%s) reached at step %d; rerun to "
-                         "continue", cfg.run.time_limit_s, cfg.run.deadline_unix, state.step)
-                break
-    finally:
-        trainer.ckpt.close()
-        writer.close()
-        if bar is not None:
-            bar.close()
-    return last
+    steps = _PolicySteps(trainer, state, workdir)
+    r = cfg.run
+    steps.loop = Loop(workdir, Cadence(r.max_steps, r.log_every, r.save_every, time_limit_s=r.time_limit_s,
+                                       deadline_unix=r.deadline_unix),
+                      start=state.step, tensorboard=r.tensorboard and jax.process_index() == 0,
+                      progress=Progress("train", "step", _loss_postfix) if r.progress and jax.process_index() == 0
+                      else None)
+    return steps.loop.run(steps.step, steps.row, steps.save, close=(trainer.ckpt.close,))
