@@ -24,16 +24,16 @@ from absl import app, flags
 from dynin_jax.io.config import ConfigError, check_choice, cli_error, load_config_file, set_override
 from dynin_jax.rl import config as rl_config
 from dynin_jax.rl.train import run as run_rl
-from dynin_jax.tokenizers.vision import lfq_train_config
-from dynin_jax.tokenizers.vision.lfq_trainer import run as run_tokenizer
 from dynin_jax.train import config as config_lib
 from dynin_jax.train.launch import set_gpu_xla_flags
 from dynin_jax.train.loop import run as run_policy
 from dynin_jax.train.preflight import check_devices, check_files
+from dynin_jax.train.tokenizer import config as tokenizer_config
+from dynin_jax.train.tokenizer.image_sources import SOURCES as IMAGE_SOURCES
+from dynin_jax.train.tokenizer.trainer import run as run_tokenizer
 
 PROG = "train.py"
 KINDS = ("policy", "tokenizer", "rl")
-IMAGE_SOURCES = ("scenes", "reach", "frames")  # what the tokenizer trainer can make (image_sources.py)
 OVERRIDE_PREFIXES = ("--config.", "-config.")
 
 _CONFIG = flags.DEFINE_string("config", "configs/stage1_oxe.py:tiny", "Config file, optionally with :variant; "
@@ -89,7 +89,7 @@ def check_config(cfg_dict: dict):
     kind = cfg_dict.get("kind", "policy")
     check_choice("kind", kind, KINDS)
     if kind == "tokenizer":  # configs/tokenizer_mjx.py: the LFQ image tokenizer
-        cfg = lfq_train_config.from_dict(cfg_dict)
+        cfg = tokenizer_config.from_dict(cfg_dict)
         check_choice("data.source", cfg.data.source, IMAGE_SOURCES)
         if cfg.data.source == "frames" and not os.path.exists(cfg.data.frames_path):
             raise ConfigError(f"data.frames_path={cfg.data.frames_path!r}: no such file or directory")

@@ -85,9 +85,10 @@ def _train_config(args, downsample: int, total_steps: int, time_limit_s: float):
 
 def _calibrate_step_time(cfg_dict, steps: int = 20) -> tuple[float, float]:
     """(compile seconds, seconds per step) of the train step at these sizes."""
-    from dynin_jax.tokenizers.vision import lfq_trainer, magvit
-    from dynin_jax.tokenizers.vision.image_sources import make_image_source
-    from dynin_jax.tokenizers.vision.lfq_train_config import from_dict
+    from dynin_jax.tokenizers.vision import magvit
+    from dynin_jax.train.tokenizer import trainer as lfq_trainer
+    from dynin_jax.train.tokenizer.config import from_dict
+    from dynin_jax.train.tokenizer.image_sources import make_image_source
 
     cfg = from_dict(cfg_dict)
     mcfg = cfg.magvit_config()
@@ -109,7 +110,7 @@ def _calibrate_step_time(cfg_dict, steps: int = 20) -> tuple[float, float]:
 
 
 def train(args):
-    from dynin_jax.tokenizers.vision import lfq_trainer
+    from dynin_jax.train.tokenizer import trainer as lfq_trainer
 
     budget = 60.0 * args.train_minutes
     for downsample in (int(x) for x in args.downsample.split(",")):

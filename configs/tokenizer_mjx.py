@@ -24,7 +24,7 @@ def get_config(arg: str = ""):
     args = parse_variants(arg, {"tiny": bool, "downsample": int, "bits": int, "size": int, "steps": int,
                                 "minutes": float, "batch": int, "ch": int})
     c = ml_collections.ConfigDict()
-    c.kind = "tokenizer"  # train.py dispatches on this to dynin_jax.tokenizers.vision.lfq_trainer.run
+    c.kind = "tokenizer"  # train.py dispatches on this to dynin_jax.train.tokenizer.trainer.run
     c.model = dict(preset="small", downsample=8, ch=64, bits=13, num_res_blocks=2, num_groups=32,
                    dtype="bfloat16", overrides={})
     c.tokens = dict(space="dynin_omni")

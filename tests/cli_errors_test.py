@@ -23,10 +23,9 @@ from dynin_jax.io.checkpoint import save_weights
 from dynin_jax.io.config import (ConfigError, check_range, check_type, load_config_file, parse_variants,
                                  set_override)
 from dynin_jax.recipes import collect_demos as collect
-from dynin_jax.recipes import libero
+from dynin_jax.recipes import libero, sim_frames
 from dynin_jax.recipes.checks import PipelineSection, check_recipe_config
 from dynin_jax.rl import config as rl_config
-from dynin_jax.tokenizers.vision import sim_frames
 from dynin_jax.train import config as config_lib
 from dynin_jax.train.data_feed import PIPELINE_DEFAULTS
 
@@ -296,9 +295,9 @@ def test_evaluate_names_the_source_flag(tmp_path, capsys, two_source_checkpoint,
      ["--task: task index 42 out of range"]),
     (visualize.main, "python -m dynin_jax.envs.mjx_libero.visualize", ["sheet", "--size", "3"],
      ["--size: image_size 3x3 is outside"]),
-    (sim_frames.main, "python -m dynin_jax.tokenizers.vision.sim_frames", ["--suites", "libero_spatail"],
+    (sim_frames.main, "python -m dynin_jax.recipes.sim_frames", ["--suites", "libero_spatail"],
      ["--suites: unknown suite 'libero_spatail'", "did you mean 'libero_spatial'"]),
-    (sim_frames.main, "python -m dynin_jax.tokenizers.vision.sim_frames", ["--image-size", "7"],
+    (sim_frames.main, "python -m dynin_jax.recipes.sim_frames", ["--image-size", "7"],
      ["--image-size: image_size 7x7"]),
 ])
 def test_other_clis_check_flags_before_writing(tmp_path, capsys, fn, prog, argv, fragments):
@@ -314,7 +313,7 @@ def test_other_clis_check_flags_before_writing(tmp_path, capsys, fn, prog, argv,
 
 def test_sim_frames_checks_the_output_directory_first(tmp_path, capsys):
     rc, err = run_cli(capsys, sim_frames.main, ["--out", str(tmp_path / "missing" / "f.npz")])
-    assert_one_error(rc, err, "python -m dynin_jax.tokenizers.vision.sim_frames", "directory", "does not exist")
+    assert_one_error(rc, err, "python -m dynin_jax.recipes.sim_frames", "directory", "does not exist")
 
 
 def test_converter_errors_name_the_program(tmp_path, capsys):

@@ -19,9 +19,9 @@ from dynin_jax.eval import config as eval_config
 from dynin_jax.inference.compose import COMPOSITIONS
 from dynin_jax.inference.decode_settings import ACTION_PRESETS, CACHE_MODES
 from dynin_jax.io.config import ConfigError, check_choice, check_ranges, config_section
-from dynin_jax.tokenizers.vision import lfq_train_config
 from dynin_jax.tokens import TokenSpace
 from dynin_jax.train import config as train_config
+from dynin_jax.train.tokenizer import config as tokenizer_config
 
 TOKENIZER_KINDS = ("lfq", "color_grid")
 
@@ -143,7 +143,7 @@ def check_recipe_config(cfg: Mapping[str, Any], workdir: str, *, eval_kwargs: Ca
     tok = config_section("tokenizer", TokenizerSection, top.tokenizer, "recipe config")
     config_section("pipeline", PipelineSection, top.pipeline, "recipe config")
     try:
-        tcfg = lfq_train_config.from_dict(dict(tok.config))
+        tcfg = tokenizer_config.from_dict(dict(tok.config))
     except ValueError as e:
         raise ConfigError(f"tokenizer.config: {e}") from None
     train = _train_config(top.train, tok, workdir)

@@ -276,7 +276,7 @@ class Recipe:
         tcfg = t["config"]
         size = int(self.cfg["train"]["data"]["image_size"])
         if t["kind"] == "color_grid":
-            from dynin_jax.eval.image_metrics import psnr, ssim
+            from dynin_jax.tokenizers.vision.image_metrics import psnr, ssim
             from dynin_jax.recipes.demos import frame_pool
             from dynin_jax.tokenizers.vision import ColorGridTokenizer
             from dynin_jax.tokens import TokenSpace
@@ -288,7 +288,7 @@ class Recipe:
                        "eval": {"psnr": float(psnr(rec, held).mean()), "ssim": float(ssim(rec, held).mean())}}
             return True, summary, []
         from dynin_jax.recipes.demos import frame_pool
-        from dynin_jax.tokenizers.vision.lfq_trainer import run as run_tokenizer
+        from dynin_jax.train.tokenizer.trainer import run as run_tokenizer
         import numpy as np
         if int(tcfg["data"]["image_size"]) != size:
             raise ValueError(f"tokenizer.config.data.image_size={tcfg['data']['image_size']} != "

@@ -57,7 +57,7 @@ def _batches(items, n):
 
 
 def _image_scores(pred: np.ndarray, ref: np.ndarray) -> dict[str, float]:
-    from dynin_jax.eval.image_metrics import psnr, ssim
+    from dynin_jax.tokenizers.vision.image_metrics import psnr, ssim
     return {"psnr": float(np.mean(psnr(pred, ref))), "ssim": float(np.mean(ssim(pred, ref)))}
 
 

@@ -16,7 +16,7 @@ from config_test import ROOT, load_stage1
 
 @pytest.fixture(scope="module")
 def tokenizer_dir(tmp_path_factory):
-    from dynin_jax.tokenizers.vision.lfq_trainer import run
+    from dynin_jax.train.tokenizer.trainer import run
     spec = importlib.util.spec_from_file_location("tok", os.path.join(ROOT, "configs", "tokenizer_mjx.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import functools
 import logging
 import os
-import time
 from typing import Any, Mapping
 
 import jax
@@ -20,14 +19,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dynin_jax.eval.image_metrics import psnr, ssim
 from dynin_jax.io.checkpoint import Checkpointer
-from dynin_jax.io.metrics import MetricsWriter
 from dynin_jax.tokenizers.vision import lfq, magvit
 from dynin_jax.tokenizers.vision.checkpoint_io import tokenizer_meta
-from dynin_jax.tokenizers.vision.image_sources import ImageSource, heldout_images, make_image_source
-from dynin_jax.tokenizers.vision.lfq_train_config import LossSection, OptimSection, TokenizerTrainConfig, from_dict
+from dynin_jax.tokenizers.vision.image_metrics import psnr, ssim
 from dynin_jax.tokenizers.vision.magvit_config import MagvitConfig
+from dynin_jax.train.skeleton import Cadence, Loop, Progress, Tick, restore_or_init
+from dynin_jax.train.tokenizer.config import LossSection, OptimSection, TokenizerTrainConfig, from_dict
+from dynin_jax.train.tokenizer.image_sources import ImageSource, heldout_images, make_image_source
 
 log = logging.getLogger("dynin_jax.tokenizer")
 
@@ -100,23 +99,60 @@ def _usage_from_counts(counts: np.ndarray) -> dict[str, float]:
     return {"train_usage": float((counts > 0).mean()), "train_perplexity": float(np.exp(-(p * np.log(p)).sum()))}
 
 
-class _Window:
-    def __init__(self):
-        self.rows: list[dict] = []
+class _TokenizerSteps:
+    """Params, optimizer state and code counts of a run, with the loop skeleton's step / row / save."""
 
-    def mean(self) -> dict[str, float]:
-        host = jax.device_get(self.rows)
-        self.rows = []
-        return {k: float(np.mean([r[k] for r in host])) for k in host[0]} if host else {}
+    def __init__(self, cfg: TokenizerTrainConfig, tx, params, opt_state, source: ImageSource, heldout: np.ndarray,
+                 data_name: str):
+        self.cfg, self.mcfg, self.space = cfg, cfg.magvit_config(), cfg.token_space()
+        self.params, self.opt_state = params, opt_state
+        self.source, self.heldout, self.data_name = source, heldout, data_name
+        self.train_step = make_train_step(tx, self.mcfg, cfg.loss)
+        self.counts = jnp.zeros((self.mcfg.codebook_size,), jnp.int32)
+        self.rows: list[dict] = []  # per-step metrics since the last logged row
+        self.last_eval: dict[str, float] = {}
+
+    def step(self, i: int) -> None:
+        self.params, self.opt_state, self.counts, m = self.train_step(self.params, self.opt_state, self.counts,
+                                                                      jnp.asarray(self.source(i)))
+        self.rows.append(m)
+
+    def row(self, tick: Tick) -> dict[str, Any] | None:
+        """The window's means every log step; the held-out eval every run.eval_every steps and at the end."""
+        r, row = self.cfg.run, {}
+        if tick.log:
+            host, self.rows = jax.device_get(self.rows), []
+            row = {k: float(np.mean([m[k] for m in host])) for k in host[0]}
+            if not np.isfinite(row["loss"]):
+                raise FloatingPointError(f"non-finite tokenizer loss at step {tick.step}: {row}")
+            row.update(_usage_from_counts(np.asarray(self.counts)))
+            self.counts = jnp.zeros_like(self.counts)
+            dt = tick.step_time_s()
+            row.update(step_time_s=dt, images_per_s=self.cfg.data.batch_size / max(dt, 1e-9),
+                       elapsed_s=tick.elapsed_s())
+        if tick.step % r.eval_every == 0 or tick.done:
+            self.last_eval = evaluate(self.params, self.mcfg, self.heldout, batch=r.eval_batch)
+            row.update({f"eval/{k}": v for k, v in self.last_eval.items()})
+        return row or None
+
+    def save(self, ckpt: Checkpointer, step: int) -> None:
+        meta = tokenizer_meta(self.mcfg, self.space, step, train_config=self.cfg.to_dict(), eval=self.last_eval,
+                              data={"source": self.data_name, "image_size": self.cfg.data.image_size})
+        ckpt.save(step, self.params, self.opt_state, meta)
+
+
+def _postfix(row: dict[str, Any]) -> dict[str, str]:
+    return {k: f"{row[k]:.3f}" for k in ("loss", "psnr_batch", "eval/psnr") if k in row}
 
 
 def run(cfg: TokenizerTrainConfig | Mapping[str, Any], workdir: str, *, image_source: ImageSource | None = None,
         heldout: np.ndarray | None = None) -> dict[str, Any]:
     """Train (or resume) until `run.max_steps` or `run.time_limit_s`; returns the last metrics row
-    (with the final held-out eval under `eval/*`)."""
+    (with the final held-out eval under `eval/*`). image_source / heldout replace the `data` section's
+    (the LIBERO recipe passes its demo frames)."""
     if not isinstance(cfg, TokenizerTrainConfig):
         cfg = from_dict(cfg)
-    mcfg, space, d, r = cfg.magvit_config(), cfg.token_space(), cfg.data, cfg.run
+    mcfg, d, r = cfg.magvit_config(), cfg.data, cfg.run
     os.makedirs(workdir, exist_ok=True)
     source = image_source or make_image_source(d.source, batch_size=d.batch_size, image_size=d.image_size,
                                                seed=d.seed, reach_episodes=d.reach_episodes,
@@ -129,70 +165,15 @@ def run(cfg: TokenizerTrainConfig | Mapping[str, Any], workdir: str, *, image_so
 
     tx = make_optimizer(cfg.optim)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=r.keep)
-    start = ckpt.latest_step()
-    if start is None:
-        params = jax.device_put(magvit.init_params(mcfg, jax.random.key(r.seed)))
-        opt_state, start = tx.init(params), 0
-    else:
-        abstract = magvit.abstract_params(mcfg)
-        params, opt_state, _ = ckpt.restore(start, abstract, jax.eval_shape(tx.init, abstract))
-        log.info("resumed tokenizer training from %s/checkpoints/%d", workdir, start)
+    params, opt_state, start = restore_or_init(
+        ckpt, tx, lambda: jax.device_put(magvit.init_params(mcfg, jax.random.key(r.seed))),
+        lambda: magvit.abstract_params(mcfg), "tokenizer training")
     log.info("tokenizer %s: %.2fM params, %d tokens per %dx%d image", mcfg, magvit.count_params(params) / 1e6,
              mcfg.num_tokens(d.image_size, d.image_size), d.image_size, d.image_size)
-
-    train_step = make_train_step(tx, mcfg, cfg.loss)
-    writer = MetricsWriter(workdir, tensorboard=r.tensorboard)
-    counts = jnp.zeros((mcfg.codebook_size,), jnp.int32)
-    bar = None
-    if r.progress:
-        from tqdm import tqdm
-        bar = tqdm(total=r.max_steps, initial=start, desc="tokenizer", unit="step", dynamic_ncols=True)
-
-    def save(step, eval_metrics):
-        meta = tokenizer_meta(mcfg, space, step, train_config=cfg.to_dict(), eval=eval_metrics,
-                              data={"source": d.source if image_source is None else "custom",
-                                    "image_size": d.image_size})
-        ckpt.save(step, params, opt_state, meta)
-
-    step, last, last_eval, window = start, {}, {}, _Window()
-    t_start = t_log = time.perf_counter()
-    n_window = 0
-    try:
-        while step < r.max_steps:
-            params, opt_state, counts, m = train_step(params, opt_state, counts, jnp.asarray(source(step)))
-            step += 1
-            n_window += 1
-            window.rows.append(m)
-            out_of_time = r.time_limit_s > 0 and time.perf_counter() - t_start >= r.time_limit_s
-            done = step == r.max_steps or out_of_time
-            row: dict[str, Any] = {}
-            if step % r.log_every == 0 or done:
-                row = window.mean()
-                if not np.isfinite(row["loss"]):
-                    raise FloatingPointError(f"non-finite tokenizer loss at step {step}: {row}")
-                row.update(_usage_from_counts(np.asarray(counts)))
-                counts = jnp.zeros_like(counts)
-                dt = (time.perf_counter() - t_log) / n_window
-                row.update(step_time_s=dt, images_per_s=d.batch_size / max(dt, 1e-9),
-                           elapsed_s=time.perf_counter() - t_start)
-                t_log, n_window = time.perf_counter(), 0
-            if step % r.eval_every == 0 or done:
-                last_eval = evaluate(params, mcfg, heldout, batch=r.eval_batch)
-                row.update({f"eval/{k}": v for k, v in last_eval.items()})
-            if row:
-                last = writer.write(step, row)
-                if bar is not None:
-                    bar.set_postfix({k: f"{last[k]:.3f}" for k in ("loss", "psnr_batch", "eval/psnr") if k in last})
-            if step % r.save_every == 0 or done:
-                save(step, last_eval)
-            if bar is not None:
-                bar.update(1)
-            if out_of_time:
-                log.info("run.time_limit_s=%s reached after %d steps", r.time_limit_s, step)
-                break
-    finally:
-        ckpt.close()
-        writer.close()
-        if bar is not None:
-            bar.close()
-    return last
+    steps = _TokenizerSteps(cfg, tx, params, opt_state, source, heldout,
+                            d.source if image_source is None else "custom")
+    loop = Loop(workdir, Cadence(r.max_steps, r.log_every, r.save_every, time_limit_s=r.time_limit_s,
+                                 log_on_stop=True),
+                start=start, tensorboard=r.tensorboard,
+                progress=Progress("tokenizer", "step", _postfix) if r.progress else None)
+    return loop.run(steps.step, steps.row, lambda step: steps.save(ckpt, step), close=(ckpt.close,))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dynin_jax.tokenizers.vision.image_sources import heldout_images, load_frames, make_image_source, split_frames
+from dynin_jax.train.tokenizer.image_sources import heldout_images, load_frames, make_image_source, split_frames
 
 
 def _write(tmp_path, n_eps=20, per_ep=3, size=8):
@@ -50,6 +50,6 @@ def test_frames_errors_name_the_problem(tmp_path):
 
 
 def test_config_requires_frames_path():
-    from dynin_jax.tokenizers.vision.lfq_train_config import DataSection
+    from dynin_jax.train.tokenizer.config import DataSection
     with pytest.raises(ValueError, match="frames_path"):
         DataSection(source="frames")

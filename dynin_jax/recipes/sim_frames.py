@@ -1,6 +1,6 @@
-"""Render a frame set of the simulator scenes for the tokenizer (`data.source='frames'`).
+"""Render a frame set of the simulator scenes for the tokenizer trainer (`data.source='frames'`).
 
-    python -m dynin_jax.tokenizers.vision.sim_frames --suites libero_spatial,libero_object \
+    python -m dynin_jax.recipes.sim_frames --suites libero_spatial,libero_object \
         --episodes 2 --every 4 --image-size 128 --out runs/frames128.npz
 
 Frames are both cameras of scripted-expert episodes (init states 0..episodes-1 of every task), every
@@ -16,13 +16,15 @@ import os
 import sys
 
 import numpy as np
+from tqdm import tqdm
 
+from dynin_jax.envs.mjx_libero.collect import collect_task
+from dynin_jax.envs.mjx_libero.render import check_size
+from dynin_jax.envs.mjx_libero.tasks import canonical_suite, suite_tasks
 from dynin_jax.io.files import atomic_path
 
 
 def render_frames(suites, episodes: int, every: int, image_size: int, num_envs: int = 10, progress=None):
-    from dynin_jax.envs.mjx_libero.collect import collect_task
-    from dynin_jax.envs.mjx_libero.tasks import suite_tasks
     images, episode, ep = [], [], 0
     for suite in suites:
         for task in suite_tasks(suite):
@@ -36,11 +38,7 @@ def render_frames(suites, episodes: int, every: int, image_size: int, num_envs: 
 
 
 def main(argv=None) -> int:
-    from tqdm import tqdm
-
-    from dynin_jax.envs.mjx_libero.render import check_size  # lazily, as render_frames: tokenizers/ knows no envs
-    from dynin_jax.envs.mjx_libero.tasks import canonical_suite
-    ap = argparse.ArgumentParser(prog="python -m dynin_jax.tokenizers.vision.sim_frames", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m dynin_jax.recipes.sim_frames", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suites", default="libero_spatial,libero_object")
     ap.add_argument("--episodes", type=int, default=2, help="episodes per task (>= 1; 10+ episodes overall "

@@ -8,14 +8,14 @@ import jax
 import numpy as np
 import pytest
 
-from dynin_jax.eval.image_metrics import psnr
 from dynin_jax.io.metrics import read_metrics
-from dynin_jax.tokenizers.vision import lfq_trainer
 from dynin_jax.tokenizers.vision.checkpoint_io import load_tokenizer
-from dynin_jax.tokenizers.vision.image_sources import heldout_images, make_image_source
-from dynin_jax.tokenizers.vision.lfq_train_config import from_dict
-from dynin_jax.tokenizers.vision.scenes import render_scenes
+from dynin_jax.tokenizers.vision.image_metrics import psnr
 from dynin_jax.tokens import TokenSpace
+from dynin_jax.train.tokenizer import trainer as lfq_trainer
+from dynin_jax.train.tokenizer.config import from_dict
+from dynin_jax.train.tokenizer.image_sources import heldout_images, make_image_source
+from dynin_jax.train.tokenizer.scenes import render_scenes
 
 _ROOT = os.path.join(os.path.dirname(__file__), "..", "..")
 

@@ -3,25 +3,28 @@
 An image source is any `source(step: int) -> uint8[B, H, W, 3]` (numpy or jax array), a pure
 function of the step so a resumed run sees the same batches. `make_image_source` builds the
 built-in ones from `data` settings; pass your own (e.g. simulator renders) to
-`lfq_trainer.run(cfg, workdir, image_source=..., heldout=...)`.
+`train.tokenizer.trainer.run(cfg, workdir, image_source=..., heldout=...)`.
 
   scenes  generated tabletop scenes (scenes.py), rendered on the accelerator
   reach   frames of dynin_jax.data.synthetic reach episodes (the tiny main config's images)
   frames  simulator renders: both cameras of mjx_libero demo shards (a directory of .mcap/.npz
           files as written by `recipes.collect_demos`, one file, or an .npz with `images`
-          uint8[N, H, W, 3] and optional `episode` int[N]); every `heldout_every`-th episode is
+          uint8[N, H, W, 3] and optional `episode` int[N], as `recipes.sim_frames` writes); every `heldout_every`-th episode is
           held out, so held-out frames come from episodes the training stream never sees
 """
 
 from __future__ import annotations
 
 import functools
+import os
 from typing import Callable
 
 import jax
 import numpy as np
 
-from dynin_jax.tokenizers.vision.scenes import render_scenes
+from dynin_jax.data.demo_shards import read_demo_frames
+from dynin_jax.data.synthetic import generate_dataset
+from dynin_jax.train.tokenizer.scenes import render_scenes
 
 ImageSource = Callable[[int], "np.ndarray | jax.Array"]
 SOURCES = ("scenes", "reach", "frames")
@@ -29,13 +32,11 @@ _HELDOUT_SALT = 7919  # held-out images come from a seed stream the training bat
 
 
 def _reach_frames(seed: int, num_episodes: int, image_size: int) -> np.ndarray:
-    from dynin_jax.data.synthetic import generate_dataset
     eps = generate_dataset(seed, num_episodes, image_size=image_size, num_steps=16)
     return np.concatenate([ep.images for ep in eps])
 
 
 def _frame_files(path: str) -> list[str]:
-    import os
     if os.path.isdir(path):
         files = sorted(os.path.join(root, f) for root, _, names in os.walk(path) for f in names
                        if f.endswith((".mcap", ".npz")))
@@ -63,7 +64,6 @@ def load_frames(path: str, image_size: int) -> tuple[np.ndarray, np.ndarray]:
                     episode.append(eps.astype(np.int64) + next_ep)
                     next_ep = int(episode[-1].max()) + 1 if len(imgs) else next_ep
                     continue
-        from dynin_jax.data.demo_shards import read_demo_frames
         for agentview, wrist in read_demo_frames(f):
             both = np.concatenate([agentview, wrist])
             images.append(both)
