@@ -1,5 +1,5 @@
 """PPO training of the remasking controller with the policy frozen: `python train.py --config
-configs/rl_remask.py` (train.py dispatches kind='rl' here).
+configs/rl_remask.py` (train.py dispatches kind='rl' here), on train/'s loop skeleton.
 
 Each iteration: one episode in every env of a batched mjx_libero task (tasks in turn), the policy
 decoding with the sampling controller (`rollout.collect_episodes`); the decisions are re-scored
@@ -21,14 +21,15 @@ from typing import Any, Mapping
 import jax
 import numpy as np
 
+from dynin_jax.envs import mjx_libero
+from dynin_jax.inference import controller as ctl
 from dynin_jax.inference.decode_settings import DecodeSettings, SpanSchedule
 from dynin_jax.inference.policy import ExecutionSettings, Policy
 from dynin_jax.io.checkpoint import Checkpointer, resolve_weights_path
-from dynin_jax.io.metrics import MetricsWriter
 from dynin_jax.rl import config as config_lib
-from dynin_jax.inference import controller as ctl
 from dynin_jax.rl import ppo
 from dynin_jax.rl.rollout import collect_episodes
+from dynin_jax.train.skeleton import Cadence, Loop, Progress, Tick, restore_or_init
 
 log = logging.getLogger("dynin_jax.rl")
 
@@ -60,8 +61,6 @@ def build_policy(cfg: config_lib.RLConfig, checkpoint: str, controller: ctl.Cont
 
 
 def make_envs(cfg: config_lib.RLConfig, image_size: int) -> dict:
-    from dynin_jax.envs import mjx_libero
-
     e = cfg.env
     return {t: mjx_libero.make(t, num_envs=e.num_envs, backend=e.backend, impl=e.impl, cameras=(e.camera,),
                                image_size=e.image_size or image_size, init=e.init) for t in e.tasks}
@@ -86,6 +85,62 @@ def advantages(tr, values: np.ndarray, num_envs: int, lam: float) -> tuple[np.nd
     return out_adv, out_ret
 
 
+class _PPOSteps:
+    """The controller's parameters and optimizer state, with the loop skeleton's step / row / save: iteration i
+    is one rollout on task i % len(env.tasks), its GAE and the PPO epochs."""
+
+    def __init__(self, cfg: config_lib.RLConfig, ccfg: ctl.ControllerConfig, cparams, opt_state, tx, policy: Policy,
+                 envs: Mapping[str, Any], checkpoint: str, ckpt: Checkpointer, on_save=None):
+        self.cfg, self.ccfg, self.cparams, self.opt_state = cfg, ccfg, cparams, opt_state
+        self.policy, self.envs, self.checkpoint, self.ckpt, self.on_save = policy, envs, checkpoint, ckpt, on_save
+        self.update_step = ppo.make_update_step(cfg.ppo, tx)
+        self.base_key = jax.random.key(cfg.run.seed + 1)
+        self.last: dict[str, Any] = {}  # the iteration's row
+
+    def step(self, it: int) -> None:
+        cfg = self.cfg
+        k_roll, k_ppo = jax.random.split(jax.random.fold_in(self.base_key, it))
+        task = cfg.env.tasks[it % len(cfg.env.tasks)]
+        env = self.envs[task]
+        t0 = time.perf_counter()
+        tr, stats = collect_episodes(self.policy, env, k_roll, reward=cfg.reward, camera=cfg.env.camera,
+                                     max_chunks=cfg.env.max_chunks)
+        rollout_s = time.perf_counter() - t0
+        data = tr.as_dict()
+        old_logp, values = ppo.evaluate_decisions(self.cparams, data, chunk=cfg.ppo.minibatch_size)
+        adv, ret = advantages(tr, values, env.num_envs, cfg.ppo.gae_lambda)
+        data.update(old_log_prob=old_logp, old_value=values, advantages=adv, returns=ret)
+        t1 = time.perf_counter()
+        self.cparams, self.opt_state, m = ppo.ppo_update(self.cparams, self.opt_state, data, k_ppo, cfg=cfg.ppo,
+                                                         update_step=self.update_step)
+        update_s = time.perf_counter() - t1
+        self.policy.set_controller_params(self.cparams)
+        row = {"return": float(stats["shaped_return"].mean()), "env_return": float(stats["env_return"].mean()),
+               "success": float(stats["success"].mean()), "evals_per_chunk": float(stats["evals_per_chunk"]),
+               "chunks": float(stats["chunks"].mean()), "decisions": int(stats["decisions"]),
+               "decisions_per_s": stats["decisions"] / max(rollout_s, 1e-9),
+               "remask_count": float(tr.count.mean()), "explained_variance": ppo.explained_variance(values, ret),
+               "rollout_s": rollout_s, "update_s": update_s, **m}
+        if not np.isfinite(row["loss"]):
+            raise FloatingPointError(f"non-finite PPO loss at iteration {it + 1}: {row}")
+        self.last = {"task": task, **row}
+
+    def row(self, tick: Tick) -> dict[str, Any] | None:
+        return self.last if tick.log else None
+
+    def save(self, it: int) -> None:
+        cfg = self.cfg
+        self.ckpt.save(it, self.cparams, self.opt_state, ctl.controller_meta(
+            self.ccfg, it, policy_checkpoint=os.path.abspath(self.checkpoint), composition=cfg.policy.composition,
+            config=cfg.to_dict()))
+        if self.on_save is not None:
+            self.on_save(it, self.cparams)
+
+
+def _postfix(row: dict[str, Any]) -> dict[str, str]:
+    return {k: f"{row[k]:.3f}" for k in ("return", "success", "evals_per_chunk", "approx_kl", "clip_frac")}
+
+
 def run(cfg: config_lib.RLConfig | Mapping[str, Any], workdir: str, *, policy_checkpoint: str | None = None,
         envs: Mapping[str, Any] | None = None, on_save=None) -> dict[str, Any]:
     """Train (or resume) the controller for `run.iterations` iterations; returns the last metrics row.
@@ -98,76 +153,15 @@ def run(cfg: config_lib.RLConfig | Mapping[str, Any], workdir: str, *, policy_ch
         raise ValueError("policy.checkpoint is empty: give a trained policy checkpoint (or run through "
                          "train.py, which trains policy.train on the fly)")
     os.makedirs(workdir, exist_ok=True)
-    meta = policy_meta(checkpoint)
-    ccfg = controller_config(cfg, meta)
+    ccfg = controller_config(cfg, policy_meta(checkpoint))
     tx = ppo.make_optimizer(cfg.ppo)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=cfg.run.keep)
-    start = ckpt.latest_step()
-    if start is None:
-        cparams = ctl.init_params(ccfg, jax.random.key(cfg.run.seed))
-        opt_state, start = tx.init(cparams), 0
-    else:
-        abstract = ctl.abstract_params(ccfg)
-        cparams, opt_state, _ = ckpt.restore(start, abstract, jax.eval_shape(tx.init, abstract))
-        log.info("resumed controller training from %s/checkpoints/%d", workdir, start)
+    cparams, opt_state, start = restore_or_init(ckpt, tx, lambda: ctl.init_params(ccfg, jax.random.key(cfg.run.seed)),
+                                                lambda: ctl.abstract_params(ccfg), "controller training")
     policy = build_policy(cfg, checkpoint, ctl.Controller(ccfg, cparams, greedy=False, trace=True))
     envs = dict(envs) if envs is not None else make_envs(cfg, int(policy.spec.image_size))
-    update_step = ppo.make_update_step(cfg.ppo, tx)
-    writer = MetricsWriter(workdir, tensorboard=cfg.run.tensorboard)
-    base_key = jax.random.key(cfg.run.seed + 1)
-    bar = None
-    if cfg.run.progress:
-        from tqdm import tqdm
-        bar = tqdm(total=cfg.run.iterations, initial=start, desc="rl", unit="iter", dynamic_ncols=True)
-
-    def save(it):
-        ckpt.save(it, cparams, opt_state, ctl.controller_meta(
-            ccfg, it, policy_checkpoint=os.path.abspath(checkpoint), composition=cfg.policy.composition,
-            config=cfg.to_dict()))
-        if on_save is not None:
-            on_save(it, cparams)
-
-    last: dict[str, Any] = {}
-    try:
-        for it in range(start, cfg.run.iterations):
-            k_roll, k_ppo = jax.random.split(jax.random.fold_in(base_key, it))
-            task = cfg.env.tasks[it % len(cfg.env.tasks)]
-            env = envs[task]
-            t0 = time.perf_counter()
-            tr, stats = collect_episodes(policy, env, k_roll, reward=cfg.reward, camera=cfg.env.camera,
-                                         max_chunks=cfg.env.max_chunks)
-            rollout_s = time.perf_counter() - t0
-            data = tr.as_dict()
-            old_logp, values = ppo.evaluate_decisions(cparams, data, chunk=cfg.ppo.minibatch_size)
-            adv, ret = advantages(tr, values, env.num_envs, cfg.ppo.gae_lambda)
-            data.update(old_log_prob=old_logp, old_value=values, advantages=adv, returns=ret)
-            t1 = time.perf_counter()
-            cparams, opt_state, m = ppo.ppo_update(cparams, opt_state, data, k_ppo, cfg=cfg.ppo,
-                                                   update_step=update_step)
-            update_s = time.perf_counter() - t1
-            policy.set_controller_params(cparams)
-            row = {"return": float(stats["shaped_return"].mean()), "env_return": float(stats["env_return"].mean()),
-                   "success": float(stats["success"].mean()), "evals_per_chunk": float(stats["evals_per_chunk"]),
-                   "chunks": float(stats["chunks"].mean()), "decisions": int(stats["decisions"]),
-                   "decisions_per_s": stats["decisions"] / max(rollout_s, 1e-9),
-                   "remask_count": float(tr.count.mean()), "explained_variance": ppo.explained_variance(values, ret),
-                   "rollout_s": rollout_s, "update_s": update_s, **m}
-            if not np.isfinite(row["loss"]):
-                raise FloatingPointError(f"non-finite PPO loss at iteration {it + 1}: {row}")
-            if (it + 1) % cfg.run.log_every == 0 or it + 1 == cfg.run.iterations:
-                last = writer.write(it + 1, {"task": task, **row})
-                if bar is not None:
-                    bar.set_postfix({k: f"{row[k]:.3f}" for k in ("return", "success", "evals_per_chunk",
-                                                                  "approx_kl", "clip_frac")})
-            else:
-                last = {"step": it + 1, "task": task, **row}
-            if (it + 1) % cfg.run.save_every == 0 or it + 1 == cfg.run.iterations:
-                save(it + 1)
-            if bar is not None:
-                bar.update(1)
-    finally:
-        ckpt.close()
-        writer.close()
-        if bar is not None:
-            bar.close()
-    return last
+    steps = _PPOSteps(cfg, ccfg, cparams, opt_state, tx, policy, envs, checkpoint, ckpt, on_save)
+    r = cfg.run
+    loop = Loop(workdir, Cadence(r.iterations, r.log_every, r.save_every), start=start, tensorboard=r.tensorboard,
+                progress=Progress("rl", "iter", _postfix) if r.progress else None)
+    return loop.run(steps.step, steps.row, steps.save, close=(ckpt.close,))
