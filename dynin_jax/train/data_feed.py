@@ -19,26 +19,26 @@ import dataclasses
 import functools
 import json
 import os
-from typing import TYPE_CHECKING
 
 import jax
 import numpy as np
 
-from dynin_jax.train.sample_bank import SampleBank
+from dynin_jax.data.pipeline import ShardPipeline, build_pipeline
 from dynin_jax.data.samples import ExampleSampler, compute_action_stats, proprio_spec, tokenize_episode
 from dynin_jax.data.shard_episodes import load_tokenized_episodes
 from dynin_jax.data.synthetic import generate_dataset
+from dynin_jax.data.synthetic_oxe import ensure_synthetic_shards
+from dynin_jax.data.token_cache import CachedEncoder
 from dynin_jax.objectives import LayoutSpec, Objective, ObjectiveSchedule, collate, serialize
 from dynin_jax.tokenizers.action import ActionStats
 from dynin_jax.tokenizers.sensor import SensorSpec
 from dynin_jax.tokenizers.text import load_text_tokenizer
 from dynin_jax.tokenizers.vision import ColorGridTokenizer
+from dynin_jax.tokenizers.vision.checkpoint_io import load_tokenizer
 from dynin_jax.tokens import TokenSpace
 from dynin_jax.train.config import TrainConfig
 from dynin_jax.train.device_feed import DeviceFeed
-
-if TYPE_CHECKING:  # the shard pipeline (mcap, grain) is imported only when data.source='mcap'
-    from dynin_jax.data.pipeline import ShardPipeline
+from dynin_jax.train.sample_bank import SampleBank
 
 
 @dataclasses.dataclass
@@ -80,7 +80,6 @@ def vision_encoder(cfg: TrainConfig, space: TokenSpace, cameras: int = 1):
         grid = ColorGridTokenizer(space, patch=d.patch)
         encode, per_image, what = grid.encode, grid.num_tokens(d.image_size, d.image_size), f"patch {d.patch}"
     else:
-        from dynin_jax.tokenizers.vision.checkpoint_io import load_tokenizer
         if not os.path.exists(d.vision_tokenizer):
             raise FileNotFoundError(f"data.vision_tokenizer={d.vision_tokenizer!r}: no such tokenizer "
                                     "checkpoint (train one with configs/tokenizer_mjx.py or import "
@@ -88,7 +87,6 @@ def vision_encoder(cfg: TrainConfig, space: TokenSpace, cameras: int = 1):
         encode, _, info = load_tokenizer(d.vision_tokenizer, space=space)
         per_image, what = info["num_tokens"](d.image_size, d.image_size), f"tokenizer {d.vision_tokenizer}"
     if d.vision_token_cache:  # frames tokenized once in large batches; misses fall back to `encode`
-        from dynin_jax.data.token_cache import CachedEncoder
         encode = CachedEncoder(d.vision_token_cache, fallback=encode)
     n_img = per_image * cameras
     if n_img != cfg.layout.image_tokens:
@@ -260,9 +258,6 @@ class ShardBatchFeed:
 
 
 def build_shard_feed(cfg: TrainConfig, layouts: dict[Objective, LayoutSpec]) -> ShardBatchFeed:
-    from dynin_jax.data.pipeline import build_pipeline
-    from dynin_jax.data.synthetic_oxe import ensure_synthetic_shards
-
     space = cfg.token_space()
     d = cfg.data
     if not d.path:
