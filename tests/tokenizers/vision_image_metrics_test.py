@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dynin_jax.eval import image_metrics as im
+from dynin_jax.tokenizers.vision import image_metrics as im
 
 skm = pytest.importorskip("skimage.metrics")
 
