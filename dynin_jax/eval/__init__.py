@@ -1,7 +1,7 @@
-"""Evaluation: image metrics (PSNR, SSIM) and the mjx_libero rollout harness (`run_evaluation`)."""
+"""Evaluation: the mjx_libero rollout harness (`run_evaluation`). Image metrics (PSNR, SSIM) are
+dynin_jax.tokenizers.vision.image_metrics."""
 
 from dynin_jax.eval.config import Condition, EvalConfig, Unit
-from dynin_jax.eval.image_metrics import psnr, psnr_jax, ssim, ssim_jax
 
 
 def run_evaluation(cfg, **kw):
@@ -10,4 +10,4 @@ def run_evaluation(cfg, **kw):
     return _run(cfg, **kw)
 
 
-__all__ = ["Condition", "EvalConfig", "Unit", "psnr", "psnr_jax", "run_evaluation", "ssim", "ssim_jax"]
+__all__ = ["Condition", "EvalConfig", "Unit", "run_evaluation"]
