@@ -19,7 +19,6 @@ import jax
 import numpy as np
 
 from dynin_jax.data.mcap_shards import ShardReader
-from dynin_jax.eval.image_metrics import psnr, ssim
 from dynin_jax.inference.compose import Composer, QueryInputs
 from dynin_jax.inference.decode import make_decoder
 from dynin_jax.inference.decode_settings import DecodeSettings
@@ -27,6 +26,7 @@ from dynin_jax.inference.fidelity import action_fidelity
 from dynin_jax.inference.layouts import build_query, single_layout
 from dynin_jax.recipes.demos import episodes_of, read_frames
 from dynin_jax.tokenizers.action import bins_to_normalized, normalize_with_stats, tokenize_with_stats
+from dynin_jax.tokenizers.vision.image_metrics import psnr, ssim
 
 
 @dataclasses.dataclass

@@ -5,7 +5,7 @@ SSIM is Wang et al. 2004 as scikit-image computes it with `gaussian_weights=True
 use_sample_covariance=False` (an 11 x 11 Gaussian window, K1 = 0.01, K2 = 0.03, the map averaged
 over window positions inside the image and over channels). `psnr`/`ssim` run in float64 numpy
 (host-side evaluation); `psnr_jax`/`ssim_jax` are the same formulas in float32 jax.numpy for use
-inside jitted code. tests/eval/image_metrics_test.py checks both against scikit-image.
+inside jitted code. tests/tokenizers/vision_image_metrics_test.py checks both against scikit-image.
 """
 
 from __future__ import annotations
