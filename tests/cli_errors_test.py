@@ -23,7 +23,7 @@ from dynin_jax.io.checkpoint import save_weights
 from dynin_jax.io.config import (ConfigError, check_range, check_type, load_config_file, parse_variants,
                                  set_override)
 from dynin_jax.recipes import collect_demos as collect
-from dynin_jax.recipes import libero, sim_frames
+from dynin_jax.recipes import libero, sim_frames, stage_evaluate
 from dynin_jax.recipes.checks import PipelineSection, check_recipe_config
 from dynin_jax.rl import config as rl_config
 from dynin_jax.train import config as config_lib
@@ -223,7 +223,7 @@ def test_recipe_overrides_keep_their_types():
                                      "tiny,tok_downsample=16", "tiny,episodes=5,steps=3,eval_episodes=2,tasks=0+3"])
 def test_shipped_recipe_variants_pass_the_checks(tmp_path, variant):
     train_cfg = check_recipe_config(libero.load_config(f"{LIBERO}:{variant}"), str(tmp_path),
-                                    eval_kwargs=libero.eval_kwargs)
+                                    eval_kwargs=stage_evaluate.eval_kwargs)
     assert train_cfg.run.max_steps >= 1
 
 

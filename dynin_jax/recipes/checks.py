@@ -13,8 +13,8 @@ import os
 from typing import Any, Callable, Mapping
 
 from dynin_jax.envs.mjx_libero import render
-from dynin_jax.envs.mjx_libero.tasks.init_states import MAX_DEMOS_PER_TASK
 from dynin_jax.envs.mjx_libero.tasks import SUITE_ALIASES, SUITES, suite_tasks
+from dynin_jax.envs.mjx_libero.tasks.init_states import MAX_DEMOS_PER_TASK
 from dynin_jax.eval import config as eval_config
 from dynin_jax.inference.compose import COMPOSITIONS
 from dynin_jax.inference.decode_settings import ACTION_PRESETS, CACHE_MODES

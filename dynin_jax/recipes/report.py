@@ -13,8 +13,7 @@ import os
 from dynin_jax.io.files import atomic_write
 from dynin_jax.io.metrics import read_metrics
 from dynin_jax.recipes.demos import short_name
-from dynin_jax.recipes.report_figures import (OBJECTIVES, frame_strip, plot_curves, plot_success,
-                                              plot_success_curve)
+from dynin_jax.recipes.report_figures import OBJECTIVES, frame_strip, plot_curves, plot_success, plot_success_curve
 from dynin_jax.recipes.stages import read_json, write_json
 
 SECTIONS = ("## Commands and device time", "## Data", "## Vision tokenizer", "## Training",

@@ -21,6 +21,8 @@ import shutil
 import time
 from typing import Any, Iterable
 
+import jax
+
 from dynin_jax.io.files import atomic_json
 
 INPUTS = "_inputs.json"
@@ -154,3 +156,13 @@ class Unit:
 def _stable(summary: dict) -> dict:
     """The summary without wall-clock fields (a rerun with equal results keeps the same digest)."""
     return {k: v for k, v in summary.items() if not (k.endswith("_s") or k.endswith("_at") or k == "wall")}
+
+
+def device_label() -> str:
+    """'gpu:NVIDIA H100 80GB HBM3 x1': the backend, the first device's kind and the device count (recorded
+    with every stage's summary and invocation row)."""
+    try:
+        d = jax.devices()[0]
+        return f"{jax.default_backend()}:{getattr(d, 'device_kind', str(d))} x{jax.device_count()}"
+    except Exception:  # noqa: BLE001 - informational only
+        return "unknown"

@@ -114,7 +114,7 @@ def test_tok_downsample_and_tok_seconds_variants():
 def test_sim_warp_variant_routes_demos_and_rollouts_through_mjx_warp(tmp_path):
     from dynin_jax.eval import EvalConfig
     from dynin_jax.recipes.demos import TaskJob
-    from dynin_jax.recipes.libero import eval_kwargs
+    from dynin_jax.recipes.stage_evaluate import eval_kwargs
     c = _cfg("quick,sim=warp")
     assert (c["collect"]["backend"], c["collect"]["impl"], c["collect"]["workers"]) == ("mjx", "warp", 4)
     assert c["collect"]["num_envs"] == c["collect"]["episodes_per_task"]  # one batch per task
@@ -136,7 +136,7 @@ def test_sim_warp_variant_routes_demos_and_rollouts_through_mjx_warp(tmp_path):
 
 def test_sim_hybrid_variant_runs_c_physics_into_the_warp_renderer(tmp_path):
     from dynin_jax.eval import EvalConfig
-    from dynin_jax.recipes.libero import eval_kwargs
+    from dynin_jax.recipes.stage_evaluate import eval_kwargs
     c = _cfg("quick,sim=hybrid")
     assert (c["collect"]["backend"], c["collect"]["renderer"]) == ("c", "warp")
     assert c["collect"]["workers"] >= 1 and c["collect"]["num_envs"] == c["collect"]["episodes_per_task"]

@@ -7,7 +7,8 @@ import os
 import numpy as np
 
 from dynin_jax.recipes import stages as st
-from dynin_jax.recipes.libero import Recipe, eval_kwargs, load_config
+from dynin_jax.recipes.libero import Recipe, load_config
+from dynin_jax.recipes.stage_evaluate import eval_kwargs
 from dynin_jax.recipes.report import SECTIONS
 
 from recipe_resume_test import _fake_collect_task  # noqa: E402  (tests/recipes is on sys.path)

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from dynin_jax.recipes import libero
+from dynin_jax.recipes import stage_train
 from dynin_jax.recipes.libero import Recipe, load_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -69,7 +69,7 @@ def test_time_limit_before_the_budget_leaves_the_stage_resumable(tmp_path, fake_
     r = _recipe(tmp_path, time_limit_s=100.0, train_budget_s=600.0)
     done, summary, _ = r.stage_train()
     assert not done and summary == {} and "time limit" in r.notes["train"]
-    assert loop.deadlines[0] < time.time() + 100.0 - libero.TRAIN_MARGIN_S + 1e-3
+    assert loop.deadlines[0] < time.time() + 100.0 - stage_train.TRAIN_MARGIN_S + 1e-3
 
 
 def test_no_budget_trains_to_max_steps(tmp_path, fake_train):
