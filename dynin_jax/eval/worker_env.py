@@ -36,7 +36,7 @@ def worker_environ(renderer: str = "auto", index: int | None = None) -> dict:
     env = dict(GPU_SHARING_WORKER_ENV if renderer == "warp" else CPU_WORKER_ENV)
     if renderer == "warp":
         # a worker builds one renderer per task it serves; Warp's own CUDA-graph capture failed at the
-        # second ("unknown capture stream", 2,000-episode run on an H100), so it is off unless chosen
+        # second ("unknown capture stream"), so it is off unless chosen
         env["DYNIN_WARP_GRAPH_MODE"] = os.environ.get("DYNIN_WARP_GRAPH_MODE", "none")
     if renderer == "warp" and index is not None:
         gpus = visible_gpus()

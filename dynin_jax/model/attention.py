@@ -21,7 +21,7 @@ def dot_product_attention(q_btnh: jax.Array, k_bsnh: jax.Array, v_bsnh: jax.Arra
         (`valid_mask.sum(-1)`), so the valid tokens of each row MUST be a left-aligned prefix
         (right padding); a mask with holes is silently treated as its count. Pad query rows are
         attended over the valid keys like any other row (not zeroed: no valid row reads them, and
-        masking the queries as well made padded 1b GP and TU steps 0.9 and 0.4 % slower on an H100).
+        masking the queries as well made padded steps slower).
 
     Returns:
       [B, T, N, H] in the dtype of q.

@@ -24,7 +24,7 @@ class KVCache(NamedTuple):
     """k, v: [L, B, S, N, H] (k after RoPE) in the compute dtype; valid: bool[B, S] or None (all real).
 
     Positions before heads, the order in which a layer's projections produce K/V: a full forward stores
-    them without a transpose (1.0 ms off the 8b prefill on an H100, benchmarks/RESULTS.md issue 6), and
+    them without a transpose (a faster prefill, benchmarks/RESULTS.md issue 6), and
     the Pallas cache kernel of the cached steps reads one head's rows with a stride. (XLA's softmax over
     the cache, the path off the GPU, transposes the layer's keys and values to heads-first order.)
     """

@@ -54,8 +54,8 @@ def _run_layers_kv(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, 
             return x, k, v
         # Loop over the first L-1 layers by index into the whole stacks (slicing the stacks [:-1] would
         # copy them), writing K/V into full [L, ...] buffers in place; then the row-restricted last layer.
-        # fori_loop: the index is the loop counter itself (an index read from an arange made the 8b
-        # prefill 61.5 ms on an H100; this loop 54.7 ms, still slower than the plain scan's 52.8 ms).
+        # fori_loop: the index is the loop counter itself (an index read from an arange was slower; the
+        # timings are in benchmarks/RESULTS.md, decode latency).
         def step(i, carry):
             x_, kb, vb = carry
             take = lambda a: None if a is None else jax.lax.dynamic_index_in_dim(a, i, keepdims=False)  # noqa: E731
@@ -152,7 +152,7 @@ def forward_with_context(graphdef: nnx.GraphDef, params: nnx.State, tokens: jax.
     Returns (hidden [B, T, D] after ln_f; KVCache of the T positions). With `context` taken from
     `forward_with_kv` of the same full sequence, hidden equals that forward's rows at `positions`.
     layers: as in `forward_with_kv`. scan_layers: overrides ModelConfig.scan_layers for this call
-    (a Python loop over layers: the cached decode step ran 3 % faster that way on an H100).
+    (a Python loop over layers: the cached decode step ran faster that way).
     """
     return _forward_kv(graphdef, params, tokens, attn_mask, positions, context, attention_impl, layers=layers,
                        scan_layers=scan_layers)

@@ -114,9 +114,8 @@ class Transformer(nnx.Module):
         return rms_norm(x[:, :length], self.ln_f.scale.get_value(), cfg.rms_eps)
 
 
-# cuDNN flash attention's backward rejects odd Q/KV lengths (H100, jax 0.11.2). A multiple of 8 keeps the GEMM rows
-# aligned: a 1b GP step padded 2011 -> 2016 took 403.6 ms against 408.2 ms padded to 2048, on one H100 in one call
-# (benchmarks/RESULTS.md, sixteenth session).
+# cuDNN flash attention's backward rejects odd Q/KV lengths (jax 0.11.2). A multiple of 8 keeps the GEMM rows
+# aligned without padding far past the sequence (a power of two was slower; benchmarks/RESULTS.md, issue 5).
 CUDNN_SEQ_MULTIPLE = 8
 
 
@@ -165,8 +164,8 @@ def _run_layers(cfg: ModelConfig, x, layers: dict[str, jax.Array], cos, sin, val
                                  eps=cfg.rms_eps, attention_impl=cfg.attention_impl)
     body = lambda x_, layer: layer_fn(x_, layer, cos, sin, valid)  # noqa: E731
     # Every use casts a layer weight to the compute dtype, so cast the stacks once, here, outside the
-    # rematerialised body: the backward then reuses the cast instead of casting each weight again (the
-    # 1b train step: 2 ms less and 1.7 GB lower peak on an H100).
+    # rematerialised body: the backward then reuses the cast instead of casting each weight again (less
+    # time and a lower peak).
     layers = jax.tree.map(lambda a: a.astype(cfg.compute_dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a,
                           layers)
     policy = REMAT_POLICIES[cfg.remat_policy]

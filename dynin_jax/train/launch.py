@@ -7,8 +7,8 @@ import shutil
 
 # XLA GPU flags (reference/jax_stack.md: all accepted by jaxlib 0.11.2; XLA aborts on unknown flags,
 # so only these). The latency-hiding scheduler overlaps FSDP collectives with compute. Triton GEMMs stay at
-# XLA's default (on): turning them off, as MaxText's flag set does, cost the 1b train step 11 % on an H100
-# (231 -> 257 ms, benchmarks/RESULTS.md issue 5).
+# XLA's default (on): turning them off, as MaxText's flag set does, slowed the 1b train step
+# (benchmarks/RESULTS.md, issue 5).
 GPU_XLA_FLAGS = (
     "--xla_gpu_enable_latency_hiding_scheduler=true",
     "--xla_gpu_enable_highest_priority_async_stream=true",
