@@ -16,16 +16,6 @@ from dynin_jax.io import checksums
 from dynin_jax.io.checkpoint import Checkpointer, CorruptCheckpointError
 
 
-def _largest_data_file(root: str) -> str:
-    files = [os.path.join(r, f) for r, _, fs in os.walk(root) for f in fs if not f.startswith("_")]
-    return max(files, key=os.path.getsize)
-
-
-def _flip(path: str, n: int = 8) -> None:
-    b = bytearray(open(path, "rb").read())
-    i = len(b) // 2
-    b[i:i + n] = bytes(x ^ 0xFF for x in b[i:i + n])
-    open(path, "wb").write(b)
 
 
 @pytest.fixture(scope="module")
@@ -35,12 +25,12 @@ def tiny(tmp_path_factory):
     return root, cfg, flat_params(params)
 
 
-def test_to_torch_refuses_a_flipped_byte_and_writes_nothing(tiny, tmp_path, capsys):
+def test_to_torch_refuses_a_flipped_byte_and_writes_nothing(tiny, tmp_path, capsys, faults):
     root, _, _ = tiny
     ck = str(tmp_path / "ck")
     shutil.copytree(root / "ck", ck)
-    victim = _largest_data_file(os.path.join(ck, "3", "params"))
-    _flip(victim)
+    victim = faults.largest_data_file(os.path.join(ck, "3", "params"))
+    faults.flip(victim)
     rel = os.path.relpath(victim, os.path.join(ck, "3"))
     out = str(tmp_path / "hf")
     with pytest.raises(ConversionError) as e:
@@ -52,7 +42,7 @@ def test_to_torch_refuses_a_flipped_byte_and_writes_nothing(tiny, tmp_path, caps
     assert to_torch.main([ck, out]) == 2 and "is damaged" in capsys.readouterr().err
 
 
-def test_import_writes_checksums_that_verify_and_catch_a_flip(tiny, tmp_path):
+def test_import_writes_checksums_that_verify_and_catch_a_flip(tiny, tmp_path, faults):
     _, cfg, p = tiny
     hf, out = str(tmp_path / "hf"), str(tmp_path / "out")
     write_hf_dir(hf, torch_state(cfg, p), llada_config_json(cfg, 800))
@@ -66,7 +56,7 @@ def test_import_writes_checksums_that_verify_and_catch_a_flip(tiny, tmp_path):
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
     ck = Checkpointer(out, keep=10**6)
     ck.restore(0, abstract)  # verifies
-    _flip(_largest_data_file(os.path.join(out, "0", "params")))
+    faults.flip(faults.largest_data_file(os.path.join(out, "0", "params")))
     with pytest.raises(CorruptCheckpointError, match=r"out/0 \(step 0\) is damaged"):
         ck.restore(0, abstract)
     ck.close()

@@ -57,18 +57,6 @@ def _trainer(work, **run):
     return Trainer(tiny_cfg(accum_steps=1, **run), work)
 
 
-def _largest_file(root: str) -> str:
-    """The biggest file under `root`: an array data file, whatever Orbax's layout (Orbax's own
-    metadata files are named with a leading underscore)."""
-    files = [os.path.join(r, f) for r, _, fs in os.walk(root) for f in fs if not f.startswith("_")]
-    return max(files, key=os.path.getsize)
-
-
-def _flip(path: str, n: int = 8) -> None:
-    b = bytearray(open(path, "rb").read())
-    i = len(b) // 2
-    b[i:i + n] = bytes(x ^ 0xFF for x in b[i:i + n])
-    open(path, "wb").write(b)
 
 
 def _changed_arrays(original: dict, item_dir: str, prefix: str) -> set[str]:
@@ -78,10 +66,10 @@ def _changed_arrays(original: dict, item_dir: str, prefix: str) -> set[str]:
     return {f"{prefix}/{k}" for k in original if not np.array_equal(original[k], got[k])}
 
 
-def test_flipped_params_byte_names_step_file_and_array(pristine, work):
+def test_flipped_params_byte_names_step_file_and_array(pristine, work, faults):
     ckdir = os.path.join(work, "checkpoints")
-    victim = _largest_file(os.path.join(ckdir, "20", "params"))
-    _flip(victim)
+    victim = faults.largest_data_file(os.path.join(ckdir, "20", "params"))
+    faults.flip(victim)
     rel = os.path.relpath(victim, os.path.join(ckdir, "20"))
     changed = _changed_arrays(pristine[1][20][0], os.path.join(ckdir, "20", "params"), "params")
     assert changed, "the flip must change stored values for this test to mean anything"
@@ -98,10 +86,10 @@ def test_flipped_params_byte_names_step_file_and_array(pristine, work):
     assert sorted(os.listdir(ckdir)) == ["10", "20"]
 
 
-def test_flipped_opt_state_byte_is_caught_at_resume_not_one_step_later(pristine, work):
+def test_flipped_opt_state_byte_is_caught_at_resume_not_one_step_later(pristine, work, faults):
     ckdir = os.path.join(work, "checkpoints")
-    victim = _largest_file(os.path.join(ckdir, "20", "opt_state"))
-    _flip(victim)
+    victim = faults.largest_data_file(os.path.join(ckdir, "20", "opt_state"))
+    faults.flip(victim)
     rel = os.path.relpath(victim, os.path.join(ckdir, "20"))
     changed = _changed_arrays(pristine[1][20][1], os.path.join(ckdir, "20", "opt_state"), "opt_state")
     assert changed
@@ -115,9 +103,9 @@ def test_flipped_opt_state_byte_is_caught_at_resume_not_one_step_later(pristine,
     assert all(np.array_equal(v, pristine[1][20][0][k]) for k, v in _host(params).items())
 
 
-def test_deleted_data_file_gives_one_message_without_orbax_noise(work, monkeypatch, capfd, caplog):
+def test_deleted_data_file_gives_one_message_without_orbax_noise(work, monkeypatch, capfd, caplog, faults):
     ckdir = os.path.join(work, "checkpoints")
-    victim = _largest_file(os.path.join(ckdir, "20", "params"))
+    victim = faults.largest_data_file(os.path.join(ckdir, "20", "params"))
     size = os.path.getsize(victim)
     os.remove(victim)
     rel = os.path.relpath(victim, os.path.join(ckdir, "20"))
@@ -137,9 +125,9 @@ def test_deleted_data_file_gives_one_message_without_orbax_noise(work, monkeypat
     assert "Traceback" not in out + err and not [r for r in caplog.records if r.levelno >= logging.WARNING]
 
 
-def test_truncated_file_and_damaged_checksums_are_named(work):
+def test_truncated_file_and_damaged_checksums_are_named(work, faults):
     ckdir = os.path.join(work, "checkpoints")
-    victim = _largest_file(os.path.join(ckdir, "10", "params"))
+    victim = faults.largest_data_file(os.path.join(ckdir, "10", "params"))
     size = os.path.getsize(victim)
     with open(victim, "r+b") as f:
         f.truncate(size // 2)
@@ -178,18 +166,18 @@ def test_incomplete_latest_step_falls_back_to_the_newest_verified_step(pristine,
         _trainer(work, resume_from="newest").restore_or_init()
 
 
-def test_fallback_with_no_verified_step_raises_and_moves_nothing(work):
+def test_fallback_with_no_verified_step_raises_and_moves_nothing(work, faults):
     ckdir = os.path.join(work, "checkpoints")
     for step in ("10", "20"):
-        _flip(_largest_file(os.path.join(ckdir, step, "params")))
+        faults.flip(faults.largest_data_file(os.path.join(ckdir, step, "params")))
     with pytest.raises(CorruptCheckpointError, match=r"(?s)no complete, verified step.*step 20: .*step 10: "):
         _trainer(work, resume_from="latest_valid").restore_or_init()
     assert sorted(os.listdir(ckdir)) == ["10", "20"]
 
 
-def test_weights_only_load_and_policy_load_verify(pristine, work, tmp_path):
+def test_weights_only_load_and_policy_load_verify(pristine, work, tmp_path, faults):
     ckdir = os.path.join(work, "checkpoints")
-    _flip(_largest_file(os.path.join(ckdir, "20", "params")))
+    faults.flip(faults.largest_data_file(os.path.join(ckdir, "20", "params")))
     with pytest.raises(CorruptCheckpointError, match=r"checkpoints/20 \(step 20\) is damaged"):
         _trainer(str(tmp_path / "seg2"), init_weights_from=ckdir).restore_or_init()
     with pytest.raises(CorruptCheckpointError, match=r"checkpoints/20 \(step 20\) is damaged"):
