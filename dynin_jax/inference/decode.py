@@ -11,7 +11,7 @@ commits tokens by the span's schedule (`decode_settings.SpanSchedule`):
     vision  'cosine'    MaskGIT cosine schedule over `steps` steps
     text    'threshold' (or 'base') like actions
     action  'controller' a learned count-and-position remasking controller (paper §4.3.3, SPEC §8;
-                        `dynin_jax.rl.controller`): `make_decoder(..., controller=...)` and the
+                        `dynin_jax.inference.controller`): `make_decoder(..., controller=...)` and the
                         controller's parameters as a runtime argument of the program
 
 The loop is a `lax.while_loop` that runs until no target is masked (step cap: the worst case of the
@@ -51,7 +51,7 @@ DECODE_COMPILER_OPTIONS = {"xla_gpu_enable_triton_gemm": False}
 
 
 class ActionController(Protocol):
-    """The commitment rule of schedule 'controller' (implemented by `dynin_jax.rl.controller`).
+    """The commitment rule of schedule 'controller' (implemented by `dynin_jax.inference.controller`).
 
     __call__(controller_params, hidden f32[B, T, D], probs f32[B, T, V], masked bool[B, T], step int32[],
              key) -> (commit bool[B, T], record)
@@ -294,7 +294,7 @@ def make_decoder(backbone: Backbone, layout: DecodeLayout, space: TokenSpace, se
     uses_controller = any(p.schedule.kind == "controller" for p in plans)
     if uses_controller and controller is None:
         raise ValueError(f"layout {layout.name}: DecodeSettings.action.kind='controller' needs "
-                         "make_decoder(..., controller=...) (a dynin_jax.rl.controller schedule)")
+                         "make_decoder(..., controller=...) (a dynin_jax.inference.controller schedule)")
     reuse = ContextReuse.plan(backbone, layout, settings) if settings.cache == "prefix" else None
     cap = max_steps(layout, settings)
     prog = _Program(backbone, space, plans, layout.target_positions(), cap, reuse, controller,
