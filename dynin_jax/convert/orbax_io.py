@@ -38,7 +38,7 @@ import tensorstore as ts
 from dynin_jax import model as model_lib
 from dynin_jax.convert.errors import ConversionError
 from dynin_jax.io import checksums
-from dynin_jax.io.checkpoint import Checkpointer, quiet_orbax, resolve_weights_path, verify_step
+from dynin_jax.io.checkpoint import quiet_orbax, read_meta_at, resolve_weights_path, verify_step
 from dynin_jax.io.checksums import chunk_regions
 from dynin_jax.model.config import ModelConfig
 from dynin_jax.tokens import TokenSpace
@@ -87,7 +87,7 @@ def resolve_checkpoint(path: str, step: int | None = None) -> tuple[str, int]:
 
 def read_meta(directory: str, step: int) -> dict[str, Any]:
     try:
-        return Checkpointer(directory, keep=10**6).read_meta(step)
+        return read_meta_at(os.path.join(directory, str(step)))
     except Exception as e:
         raise ConversionError(f"cannot read the meta item of {directory}/{step}", str(e)) from e
 

@@ -11,7 +11,7 @@ import time
 from dynin_jax.envs.mjx_libero.render import RENDERERS
 from dynin_jax.eval.config import NUM_INIT_STATES, EvalConfig, check_source, read_json_list
 from dynin_jax.eval.runner import SetupError, run_evaluation
-from dynin_jax.io.checkpoint import Checkpointer, CheckpointError, resolve_weights_path
+from dynin_jax.io.checkpoint import CheckpointError, read_meta_at
 
 EXAMPLES = """examples:
   python evaluate.py --env mjx_libero --policy expert --suites spatial --episodes 10 --out runs/eval_expert
@@ -101,12 +101,7 @@ def checkpoint_sources(path: str) -> list[str] | None:
     if not os.path.isdir(path):
         return None
     try:
-        directory, step = resolve_weights_path(path)
-        ck = Checkpointer(directory, keep=10**6)
-        try:
-            return list(ck.read_meta(step).get("action_stats") or {})
-        finally:
-            ck.close()
+        return list(read_meta_at(path).get("action_stats") or {})
     except CheckpointError:
         return None
 

@@ -258,6 +258,17 @@ def resolve_weights_path(path: str) -> tuple[str, int]:
     return path, steps[-1]
 
 
+def read_meta_at(path: str) -> dict[str, Any]:
+    """The meta item of a checkpoint directory's latest step, or of the step directory `path` (verified;
+    CheckpointError naming the checkpoint when it is missing or cannot be read)."""
+    directory, step = resolve_weights_path(path)
+    ck = Checkpointer(directory, keep=10**6)
+    try:
+        return ck.read_meta(step)
+    finally:
+        ck.close()
+
+
 def policy_meta(cfg, action_stats: dict, *, step: int, micro_step: int,
                 sensor_specs: dict | None = None) -> dict[str, Any]:
     """The meta item of a model checkpoint (what `Policy.load` and resuming read): step, micro-step (the data

@@ -25,7 +25,7 @@ from dynin_jax.envs import mjx_libero
 from dynin_jax.inference import controller as ctl
 from dynin_jax.inference.decode_settings import DecodeSettings, SpanSchedule
 from dynin_jax.inference.policy import ExecutionSettings, Policy
-from dynin_jax.io.checkpoint import Checkpointer, resolve_weights_path
+from dynin_jax.io.checkpoint import Checkpointer, read_meta_at
 from dynin_jax.rl import config as config_lib
 from dynin_jax.rl import ppo
 from dynin_jax.rl.rollout import collect_episodes
@@ -36,12 +36,7 @@ log = logging.getLogger("dynin_jax.rl")
 
 def policy_meta(checkpoint: str) -> dict[str, Any]:
     """The meta item of a policy checkpoint (model config, config, token space, statistics)."""
-    directory, step = resolve_weights_path(checkpoint)
-    ck = Checkpointer(directory, keep=10**6)
-    try:
-        return ck.read_meta(step)
-    finally:
-        ck.close()
+    return read_meta_at(checkpoint)
 
 
 def controller_config(cfg: config_lib.RLConfig, meta: Mapping[str, Any]) -> ctl.ControllerConfig:
